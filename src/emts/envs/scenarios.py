@@ -1,0 +1,227 @@
+"""The paper's three MetaDrive scenarios as Gymnasium environments.
+
+* observation: MetaDrive's 5-channel 84x84 bird's-eye view (road and route, ego history,
+  vehicles at t, t-5, t-10), channel-first ``uint8`` [5, 84, 84] (pixel = round(255 * value)).
+* action: ``[throttle, steer]`` in [-1, 1] (MetaDrive itself takes ``[steer, throttle]``).
+* reward: :mod:`emts.envs.reward`; every final ``info`` carries ``success``,
+  ``route_completion``, ``crash``, ``out_of_road``, ``timeout`` and the episode ``return``.
+* seeds: ``reset(seed=s)`` selects MetaDrive scenario ``s`` (map variant, traffic, and for the
+  intersection the task). Training uses seeds ``[0, train_seeds)``; evaluation the held-out
+  range starting at ``eval_seed_start``.
+
+The MetaDrive engine is a per-process singleton: create one env per process (the
+:class:`~emts.envs.vector.ProcessVectorEnv` runs many in worker processes).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from emts.envs.config import INTERSECTION_TASKS, SCENARIOS, EnvConfig
+from emts.envs.offline import prepare_metadrive
+from emts.envs.reward import Outcome, reward_terms, total_reward
+from emts.errors import UserError
+
+OBS_SHAPE = (5, 84, 84)
+MAP_OF = {"highway": "SSSS", "roundabout": "O", "intersection": "X"}
+
+
+def check_scenario(name: str) -> str:
+    if name not in SCENARIOS:
+        raise UserError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
+    return name
+
+
+def metadrive_config(cfg: EnvConfig, render_3d: bool = False) -> dict[str, Any]:
+    """The MetaDrive config of a scenario (shared by the emts env and the bare benchmark)."""
+    return dict(
+        map=MAP_OF[cfg.scenario],
+        traffic_density=cfg.density,
+        num_scenarios=cfg.eval_seed_start + cfg.eval_seeds,
+        start_seed=0,
+        map_config=dict(lane_num=cfg.lanes),
+        horizon=None,  # the time limit is emts's (a timeout, reported as truncation)
+        crash_vehicle_done=True,
+        crash_object_done=True,
+        out_of_road_done=True,
+        use_render=render_3d,
+        log_level=50,
+        random_traffic=False,  # traffic follows the seed: same seed, same episode
+        resolution_size=84,
+        distance=30,
+        norm_pixel=True,
+    )
+
+
+def _heading_of(lane) -> float:
+    return float(lane.heading_theta_at(lane.length / 2.0))
+
+
+def _classify_turn(delta: float) -> str:
+    d = (delta + math.pi) % (2 * math.pi) - math.pi
+    if abs(d) < math.pi / 6:
+        return "straight"
+    if abs(d) > 5 * math.pi / 6:
+        return "uturn"
+    return "left" if d > 0 else "right"
+
+
+class DrivingEnv(gym.Env):
+    """One scenario; see the module docstring."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, scenario: str = "highway", config: EnvConfig | None = None, render_mode: str | None = None,
+                 **overrides: Any):
+        check_scenario(config.scenario if config is not None else scenario)
+        from emts.config import from_dict, to_dict
+
+        base = config if config is not None else EnvConfig(scenario=scenario)
+        self.cfg: EnvConfig = from_dict(EnvConfig, {**to_dict(base), **overrides}) if overrides else base
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Box(0, 255, OBS_SHAPE, dtype=np.uint8)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self._md = None
+        self._prev_action = np.zeros(2)
+        self._steps = 0
+        self._return = 0.0
+        self._last_travelled = 0.0
+        self.task = "straight"
+
+    # -- MetaDrive plumbing -------------------------------------------------------------
+    @property
+    def metadrive(self):
+        """The underlying MetaDrive env (created on first reset)."""
+        return self._md
+
+    @property
+    def vehicle(self):
+        return self._md.agent
+
+    def _make_metadrive(self):
+        prepare_metadrive(render_3d=False)
+        from metadrive.component.pgblock.intersection import InterSection
+        from metadrive.envs.top_down_env import TopDownMetaDrive
+
+        # U-turn lanes exist only when the block is built with them (a class flag in MetaDrive).
+        InterSection._enable_u_turn_flag = self.cfg.scenario == "intersection" and "uturn" in self.cfg.intersection_tasks
+        return TopDownMetaDrive(metadrive_config(self.cfg))
+
+    def _choose_intersection_task(self, seed: int) -> None:
+        """Pick the task for this seed and steer MetaDrive's navigation to its exit."""
+        tasks = self.cfg.intersection_tasks
+        self.task = tasks[seed % len(tasks)]
+        nav = self.vehicle.navigation
+        road_network = self._md.engine.current_map.road_network
+        spawn = self.vehicle.lane
+        spawn_heading = _heading_of(spawn)
+        exits = {}
+        block = self._md.engine.current_map.blocks[-1]
+        for sock in block.get_socket_list():
+            lane = road_network.get_lane((sock.positive_road.start_node, sock.positive_road.end_node, 0))
+            exits[_classify_turn(_heading_of(lane) - spawn_heading)] = sock.positive_road.end_node
+        if "uturn" in tasks:
+            exits["uturn"] = "->"  # the entry road, driven back out through the U-turn lane
+        dest = exits.get(self.task)
+        if dest is None:
+            raise RuntimeError(f"intersection map has no exit for task {self.task!r}: {sorted(exits)}")
+        nav.set_route(self.vehicle.lane_index, dest)
+        self._last_travelled = 0.0
+
+    def _observe(self) -> np.ndarray:
+        agent_id, vehicle = next(iter(self._md.agents.items()))
+        return self._md.observations[agent_id].observe(vehicle)
+
+    def _obs(self, o: np.ndarray) -> np.ndarray:
+        # HWC float [0, 1] -> CHW uint8; one pass, no intermediate float copies kept.
+        return np.ascontiguousarray((o * 255.0 + 0.5).astype(np.uint8).transpose(2, 0, 1))
+
+    # -- Gymnasium API ------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(0, self.cfg.train_seeds))
+        limit = self.cfg.eval_seed_start + self.cfg.eval_seeds
+        if not 0 <= seed < limit:
+            raise UserError(f"seed {seed} is outside the scenario range [0, {limit})")
+        if self._md is None:
+            self._md = self._make_metadrive()
+        else:
+            # MetaDrive draws the first frame's ego-history channel before clearing the previous
+            # episode's positions; clear them first so equal seeds give equal episodes.
+            for ob in self._md.observations.values():
+                if hasattr(ob, "stack_past_pos"):
+                    ob.stack_past_pos.clear()
+        o, _ = self._md.reset(seed=int(seed))
+        self.seed_used = int(seed)
+        if self.cfg.scenario == "intersection":
+            self._choose_intersection_task(seed)
+            o = self._observe()
+        self._prev_action = np.zeros(2)
+        self._steps = 0
+        self._return = 0.0
+        self._last_travelled = float(self.vehicle.navigation.travelled_length)
+        self.route_length = float(self.vehicle.navigation.total_length)
+        self.max_steps = self.cfg.max_steps(self.route_length)
+        return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
+                              "route_length_m": self.route_length, "time_limit": self.max_steps}
+
+    def step(self, action):
+        if self._md is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        o, _, md_terminated, _, md_info = self._md.step([a[1], a[0]])
+        self._steps += 1
+        nav = self.vehicle.navigation
+        travelled = float(nav.travelled_length)
+        progress = travelled - self._last_travelled
+        self._last_travelled = travelled
+        success = bool(md_info.get("arrive_dest", False))
+        crash = bool(md_info.get("crash_vehicle", False) or md_info.get("crash_object", False)
+                     or md_info.get("crash_building", False) or md_info.get("crash_sidewalk", False)
+                     or md_info.get("crash_human", False) or md_info.get("crash", False))
+        out_of_road = bool(md_info.get("out_of_road", False))
+        terminated = bool(md_terminated or success or crash or out_of_road)
+        timeout = (not terminated) and self._steps >= self.max_steps
+        outcome = Outcome(success, crash and not success, out_of_road and not success, timeout)
+        terms = reward_terms(self.cfg.reward, progress, float(self.vehicle.speed_km_h), a, self._prev_action, outcome)
+        r = total_reward(self.cfg.reward, terms)
+        self._prev_action = a
+        self._return += r
+        info = {
+            "success": outcome.success, "crash": outcome.crash, "out_of_road": outcome.out_of_road,
+            "timeout": timeout, "route_completion": float(np.clip(nav.route_completion, 0.0, 1.0)),
+            "speed_kmh": float(self.vehicle.speed_km_h), "reward_terms": terms._asdict(),
+            "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
+        }
+        return self._obs(o), float(r), terminated, timeout, info
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self._md is None:
+            return None
+        o = self._observe()
+        return (o[..., :3] * 255).astype(np.uint8)
+
+    def close(self):
+        if self._md is not None:
+            self._md.close()
+            self._md = None
+
+
+def make_env(scenario: str, config: EnvConfig | None = None, **overrides: Any) -> DrivingEnv:
+    """Build a scenario env; ``config`` (an EnvConfig) wins over ``scenario``."""
+    if config is not None:
+        return DrivingEnv(config=config, **overrides)
+    return DrivingEnv(scenario=check_scenario(scenario), **overrides)
+
+
+def register_envs() -> None:
+    for name in SCENARIOS:
+        env_id = f"emts/{name}-v0"
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="emts.envs.scenarios:DrivingEnv", kwargs={"scenario": name},
+                         disable_env_checker=True)

@@ -1,0 +1,1 @@
+"""Evaluation: episodes on held-out seeds, success and route-completion rates."""

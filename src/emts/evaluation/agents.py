@@ -1,0 +1,36 @@
+"""Policy specs -> agents.
+
+An agent acts on a :class:`~emts.envs.DrivingEnv`: ``act`` returns one action ``[2]`` (a
+per-step driver) or a skill ``[T, 2]`` (executed without re-planning). Specs:
+
+* a built-in driver name: ``idm``, ``ppo-expert``, ``random``, ``constant``;
+* ``encoder:PATH``: an expert intention encoder driving through the skill decoder;
+* a trained run directory or checkpoint file (EMTS and the baselines).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from emts.errors import UserError
+from emts.experts.drivers import BUILTIN_DRIVERS, make_driver
+
+
+def make_agent(spec: str):
+    if spec in BUILTIN_DRIVERS:
+        return make_driver(spec)
+    if spec.startswith("encoder:"):
+        try:
+            from emts.experts.encoder_agent import EncoderAgent
+        except ImportError:
+            raise UserError("expert intention encoders are not available in this build") from None
+        return EncoderAgent.load(spec.split(":", 1)[1])
+    path = Path(spec)
+    if path.exists():
+        try:
+            from emts.training.agent import load_trained_agent
+        except ImportError:
+            raise UserError(f"{spec} looks like a checkpoint, but trained agents are not available in this build") from None
+        return load_trained_agent(path)
+    raise UserError(f"unknown policy {spec!r}: use a built-in driver ({', '.join(BUILTIN_DRIVERS)}), "
+                    "encoder:PATH, or an existing run directory / checkpoint")

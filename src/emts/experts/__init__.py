@@ -1,0 +1,1 @@
+"""Expert drivers, their demonstrations and their intention encoders."""

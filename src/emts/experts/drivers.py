@@ -1,0 +1,94 @@
+"""Built-in drivers: per-step policies that act on a :class:`~emts.envs.DrivingEnv`.
+
+A driver sees the emts observation and, for the rule-based and shipped experts, the
+simulator state (``env.vehicle``), as MetaDrive's own policies do. Actions are emitted in
+emts's ``[throttle, steer]`` order, clipped to [-1, 1] (MetaDrive's IDM emits unclipped
+values such as -2.01, in ``[steer, throttle]`` order).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from emts.errors import UserError
+
+
+class Driver(Protocol):
+    name: str
+
+    def reset(self, env, seed: int) -> None: ...
+
+    def act(self, obs: np.ndarray, env) -> np.ndarray: ...
+
+
+def from_metadrive_action(steer_throttle) -> np.ndarray:
+    a = np.asarray(steer_throttle, dtype=np.float64).reshape(2)
+    return np.clip(np.array([a[1], a[0]]), -1.0, 1.0)
+
+
+class ConstantDriver:
+    """Fixed ``[throttle, steer]`` (default: half throttle, straight)."""
+
+    def __init__(self, throttle: float = 0.5, steer: float = 0.0):
+        self.name = "constant"
+        self.action = np.array([throttle, steer], dtype=np.float64)
+
+    def reset(self, env, seed: int) -> None:
+        pass
+
+    def act(self, obs, env) -> np.ndarray:
+        return self.action.copy()
+
+
+class RandomDriver:
+    """Uniform actions in [-1, 1]^2, seeded per episode."""
+
+    def __init__(self):
+        self.name = "random"
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, env, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs, env) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, 2)
+
+
+class MetaDrivePolicyDriver:
+    """Wraps a MetaDrive policy class acting on the ego vehicle (IDM, the shipped PPO expert)."""
+
+    def __init__(self, name: str, policy_cls, **attrs):
+        self.name = name
+        self.policy_cls = policy_cls
+        self.attrs = attrs  # class-attribute overrides, e.g. NORMAL_SPEED, for expert variants
+        self.policy = None
+
+    def reset(self, env, seed: int) -> None:
+        cls = self.policy_cls
+        if self.attrs:
+            cls = type(f"{cls.__name__}_{self.name}", (cls,), dict(self.attrs))
+        self.policy = cls(env.vehicle, seed)
+
+    def act(self, obs, env) -> np.ndarray:
+        return from_metadrive_action(self.policy.act())
+
+
+BUILTIN_DRIVERS = ("idm", "ppo-expert", "random", "constant")
+
+
+def make_driver(name: str) -> Driver:
+    if name == "constant":
+        return ConstantDriver()
+    if name == "random":
+        return RandomDriver()
+    if name == "idm":
+        from metadrive.policy.idm_policy import IDMPolicy
+
+        return MetaDrivePolicyDriver("idm", IDMPolicy)
+    if name == "ppo-expert":
+        from metadrive.policy.expert_policy import ExpertPolicy
+
+        return MetaDrivePolicyDriver("ppo-expert", ExpertPolicy)
+    raise UserError(f"unknown policy {name!r}; choose a built-in driver ({', '.join(BUILTIN_DRIVERS)}) or a checkpoint path")

@@ -1,0 +1,43 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+EMTS = [sys.executable, "-m", "emts.cli"]
+
+
+def run(*args, timeout=300):
+    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["evaluate", "--scenario", "mountain", "--policy", "idm"], "unknown scenario"),
+    (["evaluate", "--scenario", "highway", "--policy", "teleport"], "unknown policy"),
+    (["evaluate", "--scenario", "highway", "--policy", "idm", "--env.traffic_density", "3"], "env.traffic_density"),
+    (["evaluate", "--scenario", "highway", "--policy", "idm", "--env.lanes", "many"], "env.lanes"),
+    (["evaluate", "--scenario", "highway", "--policy", "idm", "--config", "/no/such.yaml"], "not found"),
+    (["evaluate", "--scenario", "highway", "--policy", "/no/such/run"], "unknown policy"),
+])
+def test_bad_input_is_one_line_without_traceback(args, needle):
+    r = run(*args)
+    assert r.returncode != 0
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "ALSA" not in ln]
+    assert len(lines) == 1, r.stderr
+    assert needle in lines[0] and lines[0].startswith("emts: error:")
+    assert "Traceback" not in r.stderr
+
+
+def test_evaluate_json_real_episode(tmp_path):
+    r = run("evaluate", "--scenario", "highway", "--policy", "constant", "--episodes", "1",
+            "--env.time_limit", "20", "--json", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in ("success_rate", "completion_rate", "crash_rate", "out_of_road_rate", "timeout_rate",
+                "mean_return", "episodes", "env_steps", "steps_per_second"):
+        assert key in out
+    assert out["episodes"] == 1 and out["env_steps"] == 20 and out["timeout_rate"] == 1.0
+    saved = json.loads((tmp_path / "evaluation.json").read_text())
+    assert saved["summary"]["env_steps"] == 20
+    info = json.loads((tmp_path / "run_info.json").read_text())
+    assert info["packages"]["metadrive-simulator"] == "0.4.3" and info["config"]["time_limit"] == 20

@@ -1,0 +1,119 @@
+"""Real MetaDrive episodes (short ones) in all three scenarios."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import emts  # noqa: F401  (registers the gym ids)
+from emts.envs import OBS_SHAPE, SCENARIOS, make_env
+from emts.envs.skill import SkillEnv, execute_skill
+from emts.errors import SimulatorError, UserError
+
+
+def _rollout(env, seed, actions):
+    obs, info = env.reset(seed=seed)
+    frames, rewards = [obs], []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        frames.append(obs)
+        rewards.append(r)
+        if term or trunc:
+            break
+    return np.stack(frames), np.array(rewards), info
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_real_episode_spaces_timeout_and_determinism(scenario):
+    env = gym.make(f"emts/{scenario}-v0", time_limit=25)
+    try:
+        obs, info = env.reset(seed=100003)
+        assert obs.shape == OBS_SHAPE and obs.dtype == np.uint8
+        assert env.observation_space.contains(obs)
+        assert info["time_limit"] == 25
+        actions = [np.array([0.3, 0.0])] * 40
+        f1, r1, last = _rollout(env, 100003, actions)
+        # 25 steps of gentle driving: the time limit ends it, as a truncation
+        assert len(r1) == 25 and last["timeout"] and not last["success"]
+        assert 0.0 < last["route_completion"] < 1.0
+        assert last["reward_terms"]["termination"] == env.unwrapped.cfg.reward.timeout
+        assert f1[-1].max() > 0  # the bird's-eye view shows the road
+        f2, r2, _ = _rollout(env, 100003, actions)
+        np.testing.assert_array_equal(f1, f2)
+        np.testing.assert_array_equal(r1, r2)
+        f3, _, _ = _rollout(env, 100004, actions)
+        assert not np.array_equal(f1, f3)  # another seed is another scenario
+    finally:
+        env.close()
+
+
+def test_out_of_road_terminates_with_its_penalty():
+    with make_env("highway") as env:
+        _, rewards, info = _rollout(env, 100000, [np.array([1.0, 1.0])] * 200)
+        assert info["out_of_road"] and not info["timeout"] and not info["success"]
+        assert len(rewards) < 200
+        assert info["reward_terms"]["termination"] == env.cfg.reward.out_of_road
+
+
+def test_crash_terminates_with_its_penalty():
+    # Full throttle straight into the traffic ahead (seed chosen from a measured rollout).
+    with make_env("highway") as env:
+        for seed in range(100000, 100010):
+            _, _, info = _rollout(env, seed, [np.array([1.0, 0.0])] * 300)
+            if info["crash"]:
+                break
+        assert info["crash"], "no crash in 10 seeds of full throttle into traffic"
+        assert info["reward_terms"]["termination"] == env.cfg.reward.crash
+
+
+def test_success_with_idm_on_a_short_route():
+    from emts.evaluation.evaluate import run_episode
+    from emts.experts.drivers import make_driver
+
+    with make_env("roundabout", time_limit=1500) as env:
+        results = [run_episode(env, make_driver("idm"), s) for s in (100001, 100002)]
+    assert any(r.success for r in results), results
+    ok = next(r for r in results if r.success)
+    assert ok.route_completion > 0.9 and not ok.crash and not ok.timeout
+
+
+def test_intersection_tasks_follow_the_seed():
+    with make_env("intersection") as env:
+        tasks = {}
+        for seed in range(100000, 100004):
+            _, info = env.reset(seed=seed)
+            tasks[info["task"]] = env.vehicle.navigation.total_length
+    assert set(tasks) == {"straight", "left", "right", "uturn"}
+    assert len(set(round(v) for v in tasks.values())) == 4  # four different routes
+
+
+def test_skill_execution_sums_rewards_and_stops_early():
+    with make_env("highway", time_limit=15) as env:
+        env.reset(seed=100002)
+        step = execute_skill(env, np.tile([0.5, 0.0], (10, 1)))
+        assert step.steps == 10 and not step.terminated
+        assert step.reward == pytest.approx(sum(step.info["skill_rewards"]))
+        step = execute_skill(env, np.tile([0.5, 0.0], (10, 1)))
+        assert step.steps == 5 and step.truncated and step.info["timeout"]  # limit hit at 15
+        skill_env = SkillEnv(env, horizon=10)
+        skill_env.reset(seed=100002)
+        _, r, _, _, info = skill_env.step(np.tile([0.5, 0.0], (10, 1)))
+        assert info["skill_steps"] == 10 and r == pytest.approx(sum(info["skill_rewards"]))
+        with pytest.raises(ValueError):
+            execute_skill(env, np.zeros(2))
+
+
+def test_unknown_scenario_and_seed_out_of_range():
+    with pytest.raises(UserError, match="unknown scenario"):
+        make_env("mountain")
+    with make_env("highway") as env:
+        with pytest.raises(UserError, match="outside"):
+            env.reset(seed=10**9)
+
+
+def test_3d_rendering_without_assets_is_a_clear_error():
+    from emts.envs.offline import metadrive_assets_present, prepare_metadrive
+
+    if metadrive_assets_present():
+        pytest.skip("the full MetaDrive asset pack is installed here")
+    with pytest.raises(SimulatorError, match="asset pack"):
+        prepare_metadrive(render_3d=True)
