@@ -59,3 +59,15 @@ def test_time_limit_from_route_length():
     # 250 m at 25 km/h = 36 s = 360 steps of 0.1 s
     assert cfg.max_steps(250.0) == 360
     assert replace(cfg, time_limit=77).max_steps(250.0) == 77
+
+
+def test_shipped_scenario_configs_load():
+    from pathlib import Path
+
+    from emts.config import from_dict, read_yaml
+
+    files = sorted((Path(__file__).parents[1] / "configs" / "scenarios").glob("*.yaml"))
+    assert len(files) == 3
+    for f in files:
+        cfg = from_dict(EnvConfig, read_yaml(f)["env"], "env.")
+        assert cfg.scenario == f.stem

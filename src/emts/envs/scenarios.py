@@ -168,7 +168,8 @@ class DrivingEnv(gym.Env):
         self.route_length = float(self.vehicle.navigation.total_length)
         self.max_steps = self.cfg.max_steps(self.route_length)
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
-                              "route_length_m": self.route_length, "time_limit": self.max_steps}
+                              "route_length_m": self.route_length, "time_limit": self.max_steps,
+                              "speed_mps": float(self.vehicle.speed)}
 
     def step(self, action):
         if self._md is None:
@@ -195,7 +196,7 @@ class DrivingEnv(gym.Env):
         info = {
             "success": outcome.success, "crash": outcome.crash, "out_of_road": outcome.out_of_road,
             "timeout": timeout, "route_completion": float(np.clip(nav.route_completion, 0.0, 1.0)),
-            "speed_kmh": float(self.vehicle.speed_km_h), "reward_terms": terms._asdict(),
+            "speed_kmh": float(self.vehicle.speed_km_h), "speed_mps": float(self.vehicle.speed), "reward_terms": terms._asdict(),
             "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
         }
         return self._obs(o), float(r), terminated, timeout, info

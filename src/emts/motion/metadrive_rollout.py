@@ -4,7 +4,8 @@ Used to calibrate :mod:`emts.motion.bicycle` (``emts skills calibrate``) and to 
 skills in the simulator (``emts skills eval --sim``). One :class:`MetaDriveRollouts` holds one
 MetaDrive engine (one per process): a straight, empty multi-lane road ("S" blocks, no traffic),
 on which each trial teleports the ego to a fixed pose, sets its speed directly (no run-up)
-and zero yaw rate, then executes the actions without feedback.
+and zero yaw rate, drives one straight warm-up step, then executes the actions without
+feedback; states are reported in the frame of the pose after the warm-up step.
 
 MetaDrive facts this relies on (0.4.3, measured): one ``env.step`` is
 ``physics_world_step_size * decision_repeat = 0.02 s * 5 = 0.1 s``; the action is
@@ -24,6 +25,7 @@ from emts.errors import SimulatorError
 
 #: Mid-range values of MetaDrive's default-vehicle parameter space (``pg_space.BASE_VEHICLE``).
 PINNED_DEFAULT_DYNAMICS = {"max_engine_force": 800.0, "max_brake_force": 130.0}
+WARMUP_THROTTLE = 1e-4  # engine on (no rolling-friction brake), ~0 acceleration
 
 
 @dataclass
@@ -43,7 +45,7 @@ class MetaDriveRollouts:
     """A MetaDrive engine dedicated to open-loop trials. Close it (or use ``with``) when done."""
 
     def __init__(self, seed: int = 0, num_scenarios: int = 50, pin_dynamics: dict | None = None,
-                 lane_num: int = 7, blocks: str = "SSSSSS") -> None:
+                 lane_num: int = 5, blocks: str = "SSSSSS") -> None:
         from emts.envs.offline import prepare_metadrive
 
         prepare_metadrive()
@@ -104,10 +106,11 @@ class MetaDriveRollouts:
     def run(self, v0: float, actions: np.ndarray) -> Trial:
         """Execute ``actions`` ``[T, 2]`` (emts order ``[throttle, steer]``) from speed ``v0`` m/s."""
         actions = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
-        # One settling step so the wheels carry zero steer and the contact state is fresh.
+        # A teleport takes effect in Bullet one physics sub-step late (the first 0.02 s after
+        # ``set_position`` does not move the chassis), so the trial starts after one warm-up
+        # step: straight, zero yaw rate, and a vanishing throttle (exactly 0 would coast-brake).
         self._place(v0)
-        self.env.step([0.0, 0.0])
-        self._place(v0)
+        self.env.step([0.0, WARMUP_THROTTLE])
         agent = self.env.agent
         raw = [self._read()]
         valid = True

@@ -1,0 +1,199 @@
+"""Configuration of a training run (EMTS and the MuZero-family baselines).
+
+Defaults follow the paper where it gives a value (K=20 samples, 100 simulations, T=10,
+N=3 experts, M=3 components) and the authors' public code elsewhere (REFERENCE §2: discount
+0.9 per skill, td_steps 2, unroll 2, Adam 3e-4, batch 64, policy entropy weight 5e-3).
+Each baseline is this config with another ``algo`` (its action adapter) and the overrides
+in ``configs/<algo>.yaml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from emts.config import param, section
+from emts.envs.config import SCENARIOS, EnvConfig
+from emts.errors import UserError
+from emts.networks.muzero import NetworkConfig
+from emts.training.schedules import Schedule
+
+ALGOS = ("emts", "muzero", "smz-discrete", "smz-continuous", "efficient-imitate")
+TRAIN_SCENARIOS = SCENARIOS + ("toy",)
+
+
+@dataclass(frozen=True)
+class PriorBoostSchedule(Schedule):
+    """gamma of ``P_adj = gamma max_n pi_n + (1 - gamma) f`` at the root (paper: decays in training)."""
+
+    kind: str = param("linear", "shape of the schedule", choices=("constant", "linear", "exponential", "step"))
+    start: float = param(0.5, "gamma at env step 0", low=0.0, high=1.0)
+    end: float = param(0.0, "gamma after decay_steps", low=0.0, high=1.0)
+    decay_steps: int = param(500_000, "env steps to reach `end` (half of the paper's 1 M budget)", low=1)
+
+
+@dataclass(frozen=True)
+class ExpertMixSchedule(Schedule):
+    """alpha of the root sampling mixture ``alpha mean_n pi_n + (1 - alpha) f``."""
+
+    kind: str = param("linear", "shape of the schedule", choices=("constant", "linear", "exponential", "step"))
+    start: float = param(0.5, "alpha at env step 0", low=0.0, high=1.0)
+    end: float = param(0.1, "alpha after decay_steps (experts stay a fraction of the root samples)", low=0.0, high=1.0)
+    decay_steps: int = param(500_000, "env steps to reach `end`", low=1)
+
+
+@dataclass(frozen=True)
+class TemperatureSchedule(Schedule):
+    """Visit-count temperature of self-play acting (MuZero: 1 -> 0.5 -> 0.25)."""
+
+    kind: str = param("exponential", "shape of the schedule", choices=("constant", "linear", "exponential", "step"))
+    start: float = param(1.0, "temperature at env step 0", low=0.0, high=10.0)
+    end: float = param(0.25, "temperature it decays to", low=0.0, high=10.0)
+    half_life_steps: int = param(200_000, "env steps per halving of (temperature - end)", low=1)
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    num_simulations: int = param(100, "simulations per decision (paper: 100)", low=1, high=10000)
+    num_samples: int = param(20, "children K sampled per node (paper: 20; MuZero full expansion uses all 49)", low=1, high=4096)
+    pb_c_init: float = param(1.25, "pUCT c1", low=0.0)
+    pb_c_base: float = param(19652.0, "pUCT c2", low=1.0)
+    dirichlet_alpha: float = param(0.3, "root Dirichlet noise concentration", low=1e-3, high=100.0)
+    exploration_fraction: float = param(0.25, "root noise weight in self-play (0 = off; evaluation never adds noise)", low=0.0, high=1.0)
+    normalization: str = param("tree", "Q normalisation in pUCT", choices=("tree", "node", "none"))
+    unvisited_value: str = param("zero", "normalised Q of unvisited children", choices=("zero", "parent"))
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Expert guidance (EMTS only): root sampling mixture, prior boost, posterior target."""
+
+    source: str = param("auto", "auto: the shipped ExpertEnsemble if installed, else the stand-in; "
+                        "default | stand-in | toy (the toy task's built-in experts)",
+                        choices=("auto", "default", "stand-in", "toy"))
+    alpha: ExpertMixSchedule = section(ExpertMixSchedule, "root sampling mixture weight alpha")
+    gamma: PriorBoostSchedule = section(PriorBoostSchedule, "root prior boost gamma")
+    prior_correction: str = param(
+        "sampled_muzero",
+        "root prior over the K samples: sampled_muzero = P_adj * (1/K) / beta with beta the sampling mixture "
+        "(Sampled MuZero's beta_hat/beta correction); none = P_adj as is (over-weights densely sampled regions)",
+        choices=("sampled_muzero", "none"))
+    normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
+                                        "(the paper mixes raw densities)")
+    weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
+    aux_loss_weight: float = param(0.0, "weight of MSE(tanh(component mean m), expert latent m) (authors' fork: 5.0; paper: none)", low=0.0)
+
+
+@dataclass(frozen=True)
+class SkillConfig:
+    decoder: str = param("auto", "auto: the shipped skill decoder if installed, else the stand-in; default | stand-in",
+                         choices=("auto", "default", "stand-in"))
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    discount: float = param(0.9, "discount per decision (authors: 0.9 per 10-step skill); also the search's discount", low=0.0, high=1.0)
+    td_steps: int = param(2, "n of the n-step bootstrapped value target, in decisions (authors: 2)", low=1, high=1000)
+    unroll_steps: int = param(2, "J, dynamics unroll steps in the loss (authors: 2; MuZero: 5)", low=1, high=50)
+    policy_target: str = param("posterior", "posterior: pi ∝ p_ME^(1/lambda) * w (paper eq. 7; needs experts); "
+                               "visits: MuZero's N / sum N", choices=("posterior", "visits"))
+    posterior_lambda: float = param(1.0, "temperature lambda of the posterior target", low=1e-3, high=1e3)
+    posterior_visits: str = param("exp", "w(z|s) of the posterior: exp = exp(N) / sum exp(N) (paper eq. 8, literal); "
+                                  "exp_normalized = softmax(N / sum N); linear = N / sum N",
+                                  choices=("exp", "exp_normalized", "linear"))
+    timeout_is_terminal: bool = param(True, "a timeout ends the episode in the value target (the time limit is part "
+                                      "of the task and carries a penalty); false bootstraps through it")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    batch_size: int = param(64, "unrolls per update (authors: 64)", low=1, high=8192)
+    lr: float = param(3e-4, "Adam learning rate (authors: 3e-4)", low=1e-7, high=1.0)
+    weight_decay: float = param(1e-4, "L2 coefficient c of the loss (coupled, as Adam weight_decay)", low=0.0, high=1.0)
+    grad_clip: float = param(10.0, "max global gradient norm (0 = no clipping)", low=0.0)
+    value_weight: float = param(0.25, "value loss weight (MuZero Reanalyse / LightZero: 0.25)", low=0.0)
+    reward_weight: float = param(1.0, "reward loss weight", low=0.0)
+    policy_weight: float = param(1.0, "policy loss weight", low=0.0)
+    entropy_weight: float = param(5e-3, "policy entropy bonus weight (authors: 5e-3)", low=0.0)
+    entropy_samples: int = param(8, "samples per component for the mixture entropy estimate", low=1, high=256)
+    dynamics_grad_scale: float = param(0.5, "gradient scale at each unroll step's hidden state (MuZero: 0.5)", low=0.0, high=1.0)
+    replay_ratio: float = param(8.0, "unroll samples trained on per collected decision (updates = ratio * decisions / batch)", low=0.0, high=10000.0)
+    min_replay_decisions: int = param(256, "decisions in replay before learning starts", low=1)
+    max_updates_per_round: int = param(64, "most learner updates between two self-play rounds (keeps envs busy)", low=1)
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capacity_decisions: int = param(100_000, "decisions kept (FIFO by whole trajectories); ~36 KB each on MetaDrive", low=16)
+
+
+@dataclass(frozen=True)
+class SelfPlayConfig:
+    workers: int = param(4, "environment worker processes for self-play (MetaDrive: one engine each)", low=1, high=256)
+    groups: int = param(2, "env groups pipelined: the search of one group overlaps the env steps of the others", low=1, high=8)
+    worker_timeout_s: float = param(120.0, "a worker silent this long is killed and restarted", low=1.0)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    every_env_steps: int = param(20_000, "evaluate every this many env steps (and at the start and the end)", low=1)
+    episodes: int = param(10, "greedy episodes on held-out seeds per evaluation (the same seeds each time)", low=1)
+    workers: int = param(2, "environment worker processes for evaluation", low=1, high=64)
+    at_start: bool = param(True, "evaluate the untrained agent too (the curve's first point)")
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    every_env_steps: int = param(20_000, "checkpoint every this many env steps (also after each evaluation and at the end)", low=1)
+    every_minutes: float = param(10.0, "and at least this often in wall-clock minutes", low=0.01)
+    keep: int = param(2, "checkpoints kept on disk (the newest ones)", low=1, high=100)
+
+
+@dataclass(frozen=True)
+class ToyConfig:
+    """The toy lane task (emts.training.toy): a point car must reach x = goal_m on a straight road."""
+
+    goal_m: float = param(40.0, "route length in metres", low=5.0, high=1000.0)
+    half_width_m: float = param(3.0, "road half width (|y| beyond it is out of road)", low=0.5, high=20.0)
+    time_limit: int = param(100, "steps of 0.1 s before a timeout", low=10, high=100000)
+    expert_noise: float = param(0.15, "latent noise added to the stand-in experts' good policy (per expert, scaled)", low=0.0, high=2.0)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    tensorboard: bool = param(True, "write TensorBoard events to OUT/tb")
+    progress: bool = param(True, "tqdm progress bar on stderr")
+    every_decisions: int = param(200, "write a train.csv row every this many collected decisions", low=1)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = param("emts", "algorithm (action adapter)", choices=ALGOS)
+    scenario: str = param("highway", "highway, roundabout, intersection, or toy (the built-in fast task)", choices=TRAIN_SCENARIOS)
+    env_steps: int = param(1_000_000, "environment steps to train for (paper: 1 M)", low=1)
+    seed: int = param(0, "run seed (network init, sampling, training seeds)", low=0)
+    threads: int = param(1, "torch threads in the main process", low=1, high=64)
+    env: EnvConfig = section(EnvConfig, "MetaDrive scenario (env.scenario is set from `scenario`)")
+    toy: ToyConfig = section(ToyConfig, "the toy task")
+    network: NetworkConfig = section(NetworkConfig, "MuZero network (action fields are set by the algorithm)")
+    search: SearchConfig = section(SearchConfig, "tree search")
+    experts: ExpertConfig = section(ExpertConfig, "expert guidance (EMTS)")
+    skills: SkillConfig = section(SkillConfig, "skill decoder (EMTS)")
+    temperature: TemperatureSchedule = section(TemperatureSchedule, "self-play action temperature")
+    targets: TargetConfig = section(TargetConfig, "value / policy targets")
+    learner: LearnerConfig = section(LearnerConfig, "optimisation")
+    replay: ReplayConfig = section(ReplayConfig, "replay buffer")
+    selfplay: SelfPlayConfig = section(SelfPlayConfig, "self-play workers")
+    eval: EvalConfig = section(EvalConfig, "periodic evaluation")
+    checkpoint: CheckpointConfig = section(CheckpointConfig, "checkpoints")
+    log: LogConfig = section(LogConfig, "logging")
+
+    def validate(self) -> None:
+        if self.network.frame_stack != 1:
+            raise UserError("config key 'network.frame_stack': training stacks no frames (the bird's-eye view already "
+                            "holds the history channels); use 1")
+        if self.experts.weights and any(w < 0 for w in self.experts.weights):
+            raise UserError("config key 'experts.weights': weights must be non-negative")
+
+    @property
+    def is_toy(self) -> bool:
+        return self.scenario == "toy"
