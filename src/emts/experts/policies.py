@@ -14,7 +14,8 @@ and safe enough to demonstrate with:
   compares lanes by the speed of their front cars only. Here a lane change is considered
   whenever the car ahead (within ``OVERTAKE_DIST``) is slower than the target speed by more
   than ``LANE_CHANGE_SPEED_INCREASE``; a neighbouring lane wins when its expected speed (its
-  front car's speed, or ``MAX_SPEED`` if it is free within ``OVERTAKE_DIST``) exceeds the
+  front car's speed plus ``GAP_GAIN`` km/h per metre of free gap beyond ``DISTANCE_WANTED``, or
+  ``MAX_SPEED`` if it is free within ``OVERTAKE_DIST``) exceeds the
   current lane's by that margin and it has ``SAFE_LANE_CHANGE_DISTANCE`` m free ahead and
   ``SAFE_BACK_DISTANCE`` m free behind. ``LANE_CHANGE_FREQ`` steps must pass between changes.
 
@@ -37,6 +38,7 @@ class StyledIDMPolicy(IDMPolicy):
     OVERTAKE_DIST = 40.0  # m
     SAFE_BACK_DISTANCE = 12.0  # m
     MAX_LONG_DIST = 40.0
+    GAP_GAIN = 0.0  # km/h of lane speed per metre of free gap ahead (0: compare front cars' speeds only)
 
     def act(self, *args, **kwargs):
         success = self.move_to_next_road()
@@ -83,6 +85,12 @@ class StyledIDMPolicy(IDMPolicy):
                     best, best_d = o, d
         return best, best_d
 
+    def _lane_speed(self, front_obj, front_dist) -> float:
+        """Speed (km/h) a lane offers: its front car's speed plus GAP_GAIN km/h per metre of free gap."""
+        if front_obj is None or front_dist is None or front_dist >= self.OVERTAKE_DIST:
+            return float(self.MAX_SPEED)
+        return float(min(self.MAX_SPEED, front_obj.speed_km_h + self.GAP_GAIN * max(0.0, front_dist - self.DISTANCE_WANTED)))
+
     def lane_change_policy(self, all_objects):
         nav = self.control_object.navigation
         current_lanes = nav.current_ref_lanes
@@ -94,7 +102,7 @@ class StyledIDMPolicy(IDMPolicy):
         self.available_routing_index_range = list(range(len(current_lanes)))
         self.target_speed = self.NORMAL_SPEED
         front = so.front_object() if so.has_front_object() else None
-        front_speed = front.speed_km_h if front is not None and so.front_min_distance() < self.OVERTAKE_DIST else self.MAX_SPEED
+        front_speed = self._lane_speed(front, so.front_min_distance())
         if (front is not None and front_speed < self.NORMAL_SPEED - self.LANE_CHANGE_SPEED_INCREASE
                 and self.overtake_timer > self.LANE_CHANGE_FREQ):
             idx = current_lanes.index(self.routing_target_lane)
@@ -107,7 +115,7 @@ class StyledIDMPolicy(IDMPolicy):
                 if f_dist < self.SAFE_LANE_CHANGE_DISTANCE or b_dist < self.SAFE_BACK_DISTANCE:
                     continue
                 f_obj = so.front_objs[side]
-                speed = f_obj.speed_km_h if f_obj is not None and f_dist < self.OVERTAKE_DIST else self.MAX_SPEED
+                speed = self._lane_speed(f_obj, f_dist)
                 if speed - front_speed > self.LANE_CHANGE_SPEED_INCREASE:
                     options.append((speed, f_dist, f_obj, current_lanes[idx + step]))
             if options:
