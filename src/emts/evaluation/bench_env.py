@@ -72,7 +72,8 @@ def _rate_emts(cfg: EnvConfig, steps: int, seed: int) -> tuple[float, float]:
         env.close()
 
 
-def _rate_vector(cfg: EnvConfig, steps: int, workers: int, seed: int) -> float:
+def _rate_vector(cfg: EnvConfig, steps: int, workers: int, seed: int, horizon: int = 1) -> float:
+    """Env steps/s through the worker interface; ``horizon`` > 1 sends [T, 2] skills."""
     from emts.envs.scenarios import make_env
     from emts.envs.vector import ProcessVectorEnv
 
@@ -80,19 +81,21 @@ def _rate_vector(cfg: EnvConfig, steps: int, workers: int, seed: int) -> float:
         seeds = [cfg.eval_seed_start + seed + i for i in range(workers)]
         next_seed = seeds[-1] + 1
         venv.reset(seeds)
-        actions = np.tile([0.5, 0.0], (workers, 1))
-        rounds = max(1, steps // workers)
+        actions = np.tile([0.5, 0.0], (workers, 1)) if horizon == 1 else np.tile([0.5, 0.0], (workers, horizon, 1))
+        rounds = max(1, steps // (workers * horizon))
+        taken = 0
         t0 = time.perf_counter()
         for _ in range(rounds):
-            _, _, term, trunc, _ = venv.step(actions)
+            _, _, term, trunc, infos = venv.step(actions)
+            taken += sum(i.get("skill_steps", 1) for i in infos)
             done = np.flatnonzero(term | trunc)
             if len(done):
                 venv.reset(list(range(next_seed, next_seed + len(done))), done)
                 next_seed += len(done)
-        return rounds * workers / (time.perf_counter() - t0)
+        return taken / (time.perf_counter() - t0)
 
 
-def bench_env(cfg: EnvConfig, steps: int, workers: int = 1, seed: int = 0, rounds: int = 2) -> dict:
+def bench_env(cfg: EnvConfig, steps: int, workers: int = 1, seed: int = 0, rounds: int = 2, horizon: int = 1) -> dict:
     bare, ours, inner = [], [], []
     for _ in range(rounds):
         bare.append(_rate_bare(cfg, steps, seed))
@@ -110,8 +113,8 @@ def bench_env(cfg: EnvConfig, steps: int, workers: int = 1, seed: int = 0, round
         "wrapper_overhead_fraction": float(1.0 - np.median(inner)),
     }
     if workers > 1:
-        one = _rate_vector(cfg, steps, 1, seed)
-        many = _rate_vector(cfg, steps * workers, workers, seed)
-        out.update({"workers": workers, "vector_1_worker_steps_per_s": one,
+        one = _rate_vector(cfg, steps, 1, seed, horizon)
+        many = _rate_vector(cfg, steps * workers, workers, seed, horizon)
+        out.update({"workers": workers, "skill_horizon": horizon, "vector_1_worker_steps_per_s": one,
                     f"vector_{workers}_workers_steps_per_s": many, "vector_scaling": many / one})
     return out

@@ -85,7 +85,7 @@ def cmd_bench_env(args) -> int:
     from emts.evaluation.bench_env import bench_env
 
     cfg = load_env_config(args, args.scenario)
-    result = bench_env(cfg, args.steps, args.workers, args.seed)
+    result = bench_env(cfg, args.steps, args.workers, args.seed, horizon=args.skill_horizon)
     print_result(result, args.json)
     return 0
 
@@ -118,6 +118,7 @@ def register_bench(bench) -> None:
     p.add_argument("--scenario", default="highway")
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--workers", type=int, default=1, help="also measure the parallel interface with N workers")
+    p.add_argument("--skill-horizon", type=int, default=1, help="send T-step skills to the workers (1: single steps)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     _add_env_flags(p)
