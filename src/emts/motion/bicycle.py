@@ -50,16 +50,16 @@ class BicycleParams:
 
     dt: float = 0.1                 # s, one env step
     wheelbase: float = 2.469        # m, front-to-rear axle (MetaDrive: 1.052 + 1.417)
-    cg_to_rear: float = 1.417       # m, reference point (chassis centre) to rear axle
-    max_steer: float = 0.6981       # rad, steering angle at steer = +-1 (MetaDrive: 40 deg)
-    steer_response: tuple[float, ...] = (1.0,)  # FIR weights on steer_k, steer_{k-1}, ...
-    max_lat_accel: float = 9.0      # m/s^2, soft limit of v^2 * kappa (tyre friction)
-    accel_gain: float = 2.909       # m/s^2 at throttle = 1 (4 x 800 N / 1100 kg)
-    coast_decel: float = 0.364      # m/s^2 at throttle = 0 (Bullet rolling friction, brake 2.0)
-    brake_gain: float = 23.6        # m/s^2 per unit of brake (|throttle|), before saturation
-    brake_limit: float = 5.6        # m/s^2, tyre-limited braking: min(brake_gain u, brake_limit + brake_limit_slope u)
-    brake_limit_slope: float = 7.8  # m/s^2 per unit of brake above the knee
-    turn_drag: float = 0.0          # 1/(s rad^2), steering drag: extra deceleration turn_drag * v * delta^2
+    cg_to_rear: float = 1.0891       # m, reference point (chassis centre) to rear axle
+    max_steer: float = 0.6972       # rad, steering angle at steer = +-1 (MetaDrive: 40 deg)
+    steer_response: tuple[float, ...] = (0.1938, 0.4852, 0.1879, 0.1331)  # FIR weights on steer_k, steer_{k-1}, ...
+    max_lat_accel: float = 12.9264      # m/s^2, soft limit of v^2 * kappa (tyre friction)
+    accel_gain: float = 2.7511       # m/s^2 at throttle = 1 (4 x 800 N / 1100 kg)
+    coast_decel: float = 0.3982      # m/s^2 at throttle = 0 (Bullet rolling friction, brake 2.0)
+    brake_gain: float = 24.4188        # m/s^2 per unit of brake (|throttle|), before saturation
+    brake_limit: float = 4.8257        # m/s^2, tyre-limited braking: min(brake_gain u, brake_limit + brake_limit_slope u)
+    brake_limit_slope: float = 9.144  # m/s^2 per unit of brake above the knee
+    turn_drag: float = 0.0012          # 1/(s rad^2), steering drag: extra deceleration turn_drag * v * delta^2
     v_max: float = 22.222           # m/s, engine cut-off (MetaDrive: 80 km/h)
 
     def validate(self) -> None:

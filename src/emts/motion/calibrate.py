@@ -164,10 +164,11 @@ def fit(data: dict[str, np.ndarray], init: BicycleParams = DEFAULT_PARAMS, horiz
 
     for it in range(iters):
         t0 = time.time()
-        loss = float(opt.step(closure))
+        loss = float(opt.step(closure).detach())
         if log:
             log(f"fit iteration {it + 1}/{iters}: loss {loss:.5f} ({time.time() - t0:.1f} s)")
-    p = params()
+    with torch.no_grad():
+        p = params()
     kw = {k: round(float(getattr(p, k)), 4) for k in FIT_NAMES}
     w = [round(float(x), 4) for x in p.steer_response[:-1]]
     kw["steer_response"] = tuple(w) + (round(1.0 - sum(w), 4),)  # rounded, still summing to 1
