@@ -6,8 +6,8 @@ The real components are built elsewhere (``emts.skills.vae.load_default_decoder`
 
 * decoder: ``decode(z [B, d] in [-1, 1]^d, v0 [B] m/s) -> (actions [B, T, 2], states [B, T, 4])``,
   ``latent_dim``, ``horizon``;
-* experts: ``num_experts`` N, ``latent_dim`` d, ``latents(obs uint8 [B, C, H, W]) -> [B, N, d]`` in
-  (-1, 1), ``log_density(z [B, K, d], latents [B, N, d]) -> [B, N, K]`` (normalised densities on
+* experts: ``num_experts`` N, ``latent_dim`` d, ``latents(obs uint8 [B, C, H, W], speed [B] m/s) -> [B, N, d]``
+  in (-1, 1), ``log_density(z [B, K, d], latents [B, N, d]) -> [B, N, K]`` (normalised densities on
   the box), ``sample(latents [B, N, d], n, generator) -> [B, N, n, d]``.
 
 The stand-in decoder reads z as ``(throttle, steer at t=0, steer at t=T-1)`` with the steer
@@ -23,7 +23,6 @@ import math
 import sys
 from typing import Protocol
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -44,7 +43,7 @@ class ExpertEnsembleLike(Protocol):
     num_experts: int
     latent_dim: int
 
-    def latents(self, obs: Tensor) -> Tensor: ...
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor: ...
 
     def log_density(self, z: Tensor, latents: Tensor) -> Tensor: ...
 
@@ -57,27 +56,35 @@ class ExpertEnsembleLike(Protocol):
 class RampControlDecoder:
     """Stand-in skill decoder: z = (throttle, steer_0, steer_T) -> T constant-throttle, ramped-steer actions.
 
-    ``states`` integrate a kinematic bicycle (wheelbase 2.5 m, 3 m/s^2 per unit throttle,
-    0.5 rad per unit steer, speed in [0, 10] m/s, dt 0.1 s) from the origin at speed ``v0``.
+    The steer action is ``steer_scale * z_steer`` (MetaDrive's full steer lock is far too much
+    at speed: the MetaDrive stand-in uses 0.15; the toy task 1.0). ``states`` integrate a
+    kinematic bicycle (wheelbase 2.5 m, 3 m/s^2 per unit throttle, ``max_steer_rad`` per unit
+    steer action, speed in [0, 10] m/s, dt 0.1 s) from the origin at speed ``v0``.
     """
 
     latent_dim = 3
     name = "stand-in"
 
     def __init__(self, horizon: int = 10, dt: float = 0.1, wheelbase: float = 2.5, accel: float = 3.0,
-                 max_steer_rad: float = 0.5, max_speed: float = 10.0):
+                 max_steer_rad: float = 0.5, max_speed: float = 10.0, steer_scale: float = 1.0):
         self.horizon = horizon
+        self.steer_scale = steer_scale
         self.dt, self.wheelbase, self.accel = dt, wheelbase, accel
         self.max_steer_rad, self.max_speed = max_steer_rad, max_speed
         self._ramp = torch.linspace(0.0, 1.0, horizon)  # [T]
 
-    def decode(self, z: Tensor, v0: Tensor) -> tuple[Tensor, Tensor]:
+    def actions(self, z: Tensor, v0: Tensor | None = None) -> Tensor:
+        """``[B, T, 2]`` actions of latents ``z [B, 3]`` (the speed does not change them)."""
         z = torch.as_tensor(z, dtype=torch.float32).clamp(-1.0, 1.0)
-        v = torch.as_tensor(v0, dtype=torch.float32).reshape(-1).clone()
         b = z.shape[0]
         throttle = z[:, :1].expand(b, self.horizon)
-        steer = z[:, 1:2] + (z[:, 2:3] - z[:, 1:2]) * self._ramp  # [B, T]
-        actions = torch.stack([throttle, steer], dim=-1)  # [B, T, 2]
+        steer = self.steer_scale * (z[:, 1:2] + (z[:, 2:3] - z[:, 1:2]) * self._ramp)  # [B, T]
+        return torch.stack([throttle, steer], dim=-1)
+
+    def decode(self, z: Tensor, v0: Tensor) -> tuple[Tensor, Tensor]:
+        actions = self.actions(z)  # [B, T, 2]
+        v = torch.as_tensor(v0, dtype=torch.float32).reshape(-1).clone()
+        b = actions.shape[0]
         x = torch.zeros(b)
         y = torch.zeros(b)
         th = torch.zeros(b)
@@ -109,7 +116,7 @@ class BoxGaussianExperts:
         self.num_experts = len(std)
         self.latent_dim = latent_dim
 
-    def latents(self, obs: Tensor) -> Tensor:  # pragma: no cover - abstract
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _bounds(self, mu: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
@@ -138,15 +145,33 @@ class BoxGaussianExperts:
 
 
 class ConstantExperts(BoxGaussianExperts):
-    """Stand-in MetaDrive experts: "keep the lane" at three throttle levels (decoder stand-in semantics)."""
+    """Stand-in MetaDrive experts: "keep the lane" at three throttle levels (obs-independent).
+
+    Their latents are chosen *for the decoder in use*: on a grid of z the decoder's actions
+    (at 8 m/s) are compared with "steer 0, throttle 0.3 / 0.6 / 0.9" and the closest z is
+    taken, so the stand-in means the same thing whichever decoder is installed.
+    """
 
     name = "stand-in"
+    THROTTLES = (0.3, 0.6, 0.9)
 
-    def __init__(self):
-        super().__init__(std=(0.3, 0.3, 0.3), latent_dim=3)
-        self._latents = torch.tensor([[0.3, 0.0, 0.0], [0.6, 0.0, 0.0], [0.9, 0.0, 0.0]])
+    def __init__(self, decoder: SkillDecoder | None = None):
+        d = int(decoder.latent_dim) if decoder is not None else 3
+        super().__init__(std=(0.3, 0.3, 0.3), latent_dim=d)
+        self._latents = self._keep_lane_latents(decoder) if decoder is not None else \
+            torch.tensor([[t, 0.0, 0.0] for t in self.THROTTLES])
 
-    def latents(self, obs: Tensor) -> Tensor:
+    def _keep_lane_latents(self, decoder: SkillDecoder) -> torch.Tensor:
+        d = int(decoder.latent_dim)
+        axes = [torch.linspace(-0.9, 0.9, 13 if d <= 3 else 5)] * d
+        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+        with torch.no_grad():
+            actions, _ = decoder.decode(grid, torch.full((grid.shape[0],), 8.0))
+        thr, steer = actions[..., 0].mean(-1), actions[..., 1].abs().mean(-1)
+        out = [grid[torch.argmin((thr - t).abs() + 3.0 * steer)] for t in self.THROTTLES]
+        return torch.stack(out).clamp(-0.999, 0.999)
+
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:
         return self._latents.unsqueeze(0).expand(obs.shape[0], -1, -1).clone()
 
 
@@ -157,10 +182,13 @@ def _warn(msg: str) -> None:
     sys.stderr.write(f"emts: note: {msg}\n")
 
 
+METADRIVE_STEER_SCALE = 0.15
+
+
 def load_decoder(choice: str = "auto") -> SkillDecoder:
     """``auto``: the shipped decoder if installed (else the stand-in, with a note); ``default``; ``stand-in``."""
     if choice == "stand-in":
-        return RampControlDecoder()
+        return RampControlDecoder(steer_scale=METADRIVE_STEER_SCALE)
     try:
         from emts.skills.vae import load_default_decoder  # built by the skills work
     except ImportError:
@@ -168,24 +196,26 @@ def load_decoder(choice: str = "auto") -> SkillDecoder:
             raise UserError("the shipped skill decoder (emts.skills.vae) is not installed in this build; "
                             "use --skills.decoder stand-in") from None
         _warn("skill decoder: emts.skills.vae is not installed, using the stand-in ramp decoder")
-        return RampControlDecoder()
+        return RampControlDecoder(steer_scale=METADRIVE_STEER_SCALE)
     try:
         return load_default_decoder()
     except (UserError, FileNotFoundError) as exc:
         if choice == "default":
             raise
         _warn(f"skill decoder: {exc}; using the stand-in ramp decoder")
-        return RampControlDecoder()
+        return RampControlDecoder(steer_scale=METADRIVE_STEER_SCALE)
 
 
-def load_experts(choice: str = "auto", toy_cfg=None) -> ExpertEnsembleLike:
-    """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``; ``toy``."""
+def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | None = None) -> ExpertEnsembleLike:
+    """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``; ``toy``.
+
+    The stand-in's latents are fitted to ``decoder`` (see :class:`ConstantExperts`)."""
     if choice == "toy":
         from emts.training.toy import ToyExperts
 
         return ToyExperts(toy_cfg)
     if choice == "stand-in":
-        return ConstantExperts()
+        return ConstantExperts(decoder)
     try:
         from emts.experts.encoder import ExpertEnsemble  # built by the experts work
     except ImportError:
@@ -193,14 +223,14 @@ def load_experts(choice: str = "auto", toy_cfg=None) -> ExpertEnsembleLike:
             raise UserError("the shipped expert encoders (emts.experts.encoder) are not installed in this build; "
                             "use --experts.source stand-in") from None
         _warn("experts: emts.experts.encoder is not installed, using the stand-in constant experts")
-        return ConstantExperts()
+        return ConstantExperts(decoder)
     try:
         return ExpertEnsemble.load_default()
     except (UserError, FileNotFoundError) as exc:
         if choice == "default":
             raise
         _warn(f"experts: {exc}; using the stand-in constant experts")
-        return ConstantExperts()
+        return ConstantExperts(decoder)
 
 
 def component_name(obj) -> str:
@@ -208,4 +238,4 @@ def component_name(obj) -> str:
 
 
 __all__ = ["SkillDecoder", "ExpertEnsembleLike", "RampControlDecoder", "BoxGaussianExperts", "ConstantExperts",
-           "load_decoder", "load_experts", "component_name", "np"]
+           "load_decoder", "load_experts", "component_name"]

@@ -12,13 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from emts.config import param, section
-from emts.envs.config import SCENARIOS, EnvConfig
+from emts.envs.config import EnvConfig
 from emts.errors import UserError
 from emts.networks.muzero import NetworkConfig
+from emts.training.names import ALGOS, TRAIN_SCENARIOS
 from emts.training.schedules import Schedule
-
-ALGOS = ("emts", "muzero", "smz-discrete", "smz-continuous", "efficient-imitate")
-TRAIN_SCENARIOS = SCENARIOS + ("toy",)
 
 
 @dataclass(frozen=True)
@@ -163,6 +161,8 @@ class LogConfig:
     tensorboard: bool = param(True, "write TensorBoard events to OUT/tb")
     progress: bool = param(True, "tqdm progress bar on stderr")
     every_decisions: int = param(200, "write a train.csv row every this many collected decisions", low=1)
+    export_curve: str = param("", "after each evaluation also copy eval.csv and curve.png to PATH.csv / PATH.png "
+                              "(e.g. docs/curves/emts_highway; empty = off)")
 
 
 @dataclass(frozen=True)

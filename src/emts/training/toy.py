@@ -134,7 +134,7 @@ class ToyExperts(BoxGaussianExperts):
         self._throttle = (0.4, 0.7, 1.0)
         self._gain = (0.7, 1.0, 1.5)
 
-    def latents(self, obs) -> torch.Tensor:
+    def latents(self, obs, speed=None) -> torch.Tensor:
         state = decode_obs(obs, self.cfg)
         out = [good_latent(state, self._throttle[i], self._gain[i]) + self._offset[i] for i in range(3)]
         return torch.stack(out, dim=1).clamp(-0.999, 0.999)  # [B, 3, 3]
@@ -142,3 +142,22 @@ class ToyExperts(BoxGaussianExperts):
 
 def make_toy_env(config: ToyConfig | None = None) -> ToyLaneEnv:
     return ToyLaneEnv(config)
+
+
+class CrashingToyEnv(ToyLaneEnv):
+    """For tests of worker failures: the worker process dies at its ``crash_at``-th step, once
+    (a marker file makes the restarted worker survive)."""
+
+    def __init__(self, config: ToyConfig | None = None, crash_at: int = 5, marker: str = ""):
+        super().__init__(config)
+        self.crash_at, self.marker, self.count = crash_at, marker, 0
+
+    def step(self, action):
+        import os
+        from pathlib import Path
+
+        self.count += 1
+        if self.count == self.crash_at and self.marker and not Path(self.marker).exists():
+            Path(self.marker).touch()
+            os._exit(3)
+        return super().step(action)

@@ -1,0 +1,113 @@
+"""Batched acting: one search over B roots, one decision per env.
+
+``Actor.plan(obs [B, C, H, W] uint8, speeds [B] m/s, params) -> Plan``:
+
+1. ``initial_inference`` on the B observations (one network call);
+2. root children and prior from the action adapter (EMTS: K samples from
+   ``alpha mean_n pi_n(z|o) + (1 - alpha) f(z|s)``, prior ``P_adj`` with the Sampled-MuZero
+   correction; see :func:`emts.training.adapters.root_prior`); Dirichlet noise is added by the
+   search when ``params.noise``;
+3. ``search`` with a recurrent function that makes one batched ``recurrent_inference`` +
+   ``sample_children`` call per simulation (``torch.inference_mode``, numpy in and out);
+4. a child per root from the visit counts (``temperature`` 0 = greedy);
+5. the chosen child mapped to env actions (EMTS: the skill decoder at the current speed ->
+   ``[B, T, 2]``, executed without re-planning).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from emts.networks.muzero import MuZeroNet
+from emts.search import RecurrentOutput, RootOutput, SearchSettings, search, select_action
+from emts.training.adapters import ActionAdapter, RootParams
+
+
+class ActParams(NamedTuple):
+    """Per-call acting options (schedule values at the current step)."""
+
+    root: RootParams = RootParams()
+    temperature: float = 0.0  # 0 = most visited child
+    noise: bool = False  # root Dirichlet noise (self-play only)
+
+
+class Plan(NamedTuple):
+    """One decision for each of B envs, plus what the replay stores about its search."""
+
+    env_actions: np.ndarray  # [B, T, 2] float64 (skills) or [B, 2] (per-step actions)
+    action: np.ndarray  # [B, A] float32: the chosen child's tree action
+    child_index: np.ndarray  # [B] int64
+    root_value: np.ndarray  # [B] float32: mean backed-up value of the root (value-target bootstrap)
+    network_value: np.ndarray  # [B] float32: the network's value of the root
+    children: np.ndarray  # [B, K, A] float32
+    visits: np.ndarray  # [B, K] int32
+    valid: np.ndarray  # [B, K] bool
+    log_p_me: np.ndarray | None  # [B, K] float32 (EMTS)
+    expert_latents: np.ndarray | None  # [B, N, d] float32 (EMTS)
+
+
+class Actor:
+    """Plans with ``net`` (kept in eval mode) and ``adapter``; owns its torch and numpy RNGs."""
+
+    def __init__(self, net: MuZeroNet, adapter: ActionAdapter, settings: SearchSettings, seed: int = 0):
+        self.net = net
+        self.adapter = adapter
+        self.settings = settings
+        self.k = settings.num_samples
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.rng = np.random.default_rng(int(seed))
+        self._ones: dict[int, np.ndarray] = {}
+
+    def _recurrent_fn(self, params, rng, action: np.ndarray, embedding: np.ndarray):
+        net, adapter = self.net, self.adapter
+        out = net.recurrent_inference(torch.from_numpy(embedding), adapter.net_action(torch.from_numpy(action)))
+        actions, logits, valid = adapter.expand(net, out.policy, self.k, self.gen)
+        b = action.shape[0]
+        ones = self._ones.get(b)
+        if ones is None:
+            ones = self._ones[b] = np.ones(b)
+        # the model predicts no episode end (MuZero): continuation 1; absorbing states are learned as value 0
+        return RecurrentOutput(out.reward.numpy(), ones, logits, out.value.numpy(), actions, valid), out.state.numpy()
+
+    def plan(self, obs: np.ndarray, speeds: np.ndarray, params: ActParams = ActParams()) -> Plan:
+        settings = self.settings
+        if not params.noise and settings.root_exploration_fraction > 0.0:
+            import dataclasses
+
+            settings = dataclasses.replace(settings, root_exploration_fraction=0.0)
+        was_training = self.net.training
+        self.net.eval()
+        with torch.inference_mode():
+            obs_t = torch.from_numpy(np.ascontiguousarray(obs))
+            speeds_t = torch.as_tensor(np.asarray(speeds, dtype=np.float32))
+            out = self.net.initial_inference(obs_t)
+            kids = self.adapter.root_children(self.net, out, obs_t, speeds_t, self.k, self.gen, self.rng, params.root)
+            root = RootOutput(prior_logits=kids.prior_logits, value=out.value.numpy(), embedding=out.state.numpy(),
+                              actions=kids.actions, valid=kids.valid)
+            res = search(root, self._recurrent_fn, settings, self.rng)
+            idx = select_action(res, params.temperature, self.rng)
+            chosen = res.children_actions[np.arange(len(idx)), idx]
+            env_actions = self.adapter.env_actions(chosen, np.asarray(speeds, dtype=np.float64))
+        if was_training:
+            self.net.train()
+        return Plan(env_actions=env_actions, action=chosen.astype(np.float32), child_index=idx,
+                    root_value=res.root_value.astype(np.float32), network_value=out.value.numpy().astype(np.float32),
+                    children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
+                    log_p_me=kids.log_p_me, expert_latents=kids.expert_latents)
+
+    def value_of(self, obs: np.ndarray) -> np.ndarray:
+        """The network's value [B] of observations [B, C, H, W] (bootstrap of cut episodes)."""
+        with torch.inference_mode():
+            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs))).value.numpy().copy()
+
+
+def search_settings(cfg, adapter: ActionAdapter) -> SearchSettings:
+    """SearchSettings of a TrainConfig (K from the adapter: MuZero expands all 49 actions)."""
+    s = cfg.search
+    return SearchSettings(num_simulations=s.num_simulations, num_samples=adapter.num_children(s.num_samples),
+                          discount=cfg.targets.discount, pb_c_init=s.pb_c_init, pb_c_base=s.pb_c_base,
+                          root_dirichlet_alpha=s.dirichlet_alpha, root_exploration_fraction=s.exploration_fraction,
+                          normalization=s.normalization, unvisited_value=s.unvisited_value)

@@ -1,0 +1,277 @@
+"""Action adapters: what a tree child is, how children are drawn, how a decision reaches the env.
+
+One trainer, one actor, one learner serve EMTS and the baselines; an adapter is the only
+algorithm-specific piece of acting and of the policy loss:
+
+============== ===================== =========== ======================================
+algo           child action (A)      T per dec.  children / prior
+============== ===================== =========== ======================================
+emts           latent skill z (d)    10 (skill)  root: K from ``alpha mean_n pi_n + (1-alpha) f``,
+                                                 prior ``P_adj`` (+ Sampled-MuZero correction);
+                                                 inner: K from f, uniform prior (beta = pi)
+smz-continuous [throttle, steer] (2) 1           K from a tanh-Gaussian pi, uniform prior
+smz-discrete   index of 49 (1)       1           K with replacement from pi, prior beta_hat
+                                                 (duplicates merged)
+muzero         index of 49 (1)       1           all 49 actions, prior softmax(logits)
+============== ===================== =========== ======================================
+
+Discrete actions are 7 throttle levels x 7 steer levels in [-1, 1] (paper, baselines);
+index ``i`` is throttle ``levels[i // 7]``, steer ``levels[i % 7]``.
+
+Hooks for EfficientImitate (added later): a subclass can override ``expand`` (policy +
+behaviour-cloning children with a uniform prior), and the network's discriminator reward
+head already gives the search ``-log(1 - sigmoid(D))``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
+from emts.search import (
+    emts_root_prior,
+    emts_root_sampling_log_density,
+    emts_root_sampling_mixture,
+    fused_expert_log_density,
+    sampled_muzero_prior,
+)
+
+DISCRETE_LEVELS = np.linspace(-1.0, 1.0, 7)
+
+
+class RootParams(NamedTuple):
+    """Schedule values and options of the EMTS root at the current training step."""
+
+    alpha: float = 0.0  # root sampling mixture weight of the experts
+    gamma: float = 0.0  # prior boost weight of max_n pi_n
+    prior_correction: str = "sampled_muzero"  # "sampled_muzero" | "none"
+    normalize_terms: bool = False
+    expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
+
+
+class RootChildren(NamedTuple):
+    """The K root children of B roots, and what the policy target needs about them."""
+
+    actions: np.ndarray  # [B, K, A] float32
+    prior_logits: np.ndarray  # [B, K] float64 (log prior, any offset)
+    valid: np.ndarray | None  # [B, K] bool (None = all valid)
+    log_p_me: np.ndarray | None = None  # [B, K] float32: log p_ME(z_k | o) (EMTS)
+    expert_latents: np.ndarray | None = None  # [B, N, d] float32 (EMTS)
+    source: np.ndarray | None = None  # [B, K] int: -1 = network sample, n = expert n (EMTS)
+
+
+class ActionAdapter:
+    """Base class; see the module docstring. Subclasses set the class attributes."""
+
+    name = "base"
+    action_width = 1  # A
+    decision_steps = 1  # env steps per decision (T); 1 = per-step actions
+    uses_experts = False
+
+    def network_config(self, base: NetworkConfig) -> NetworkConfig:
+        return base
+
+    def num_children(self, k: int) -> int:
+        return k
+
+    def root_children(self, net: MuZeroNet, out: NetOutput, obs: Tensor, speeds: Tensor, k: int, gen: torch.Generator,
+                      rng: np.random.Generator, params: RootParams) -> RootChildren:
+        """The K children of the B roots (obs [B, C, H, W] uint8, speeds [B] m/s)."""
+        actions, logits, valid = self.expand(net, out.policy, k, gen)
+        return RootChildren(actions, logits, valid)
+
+    def expand(self, net: MuZeroNet, policy: Tensor, k: int, gen: torch.Generator
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Children of new nodes: ``(actions [B, K, A] float32, prior_logits [B, K], valid [B, K] | None)``."""
+        raise NotImplementedError
+
+    def net_action(self, action: Tensor) -> Tensor:
+        """Tree action [B, A] float32 -> what ``recurrent_inference`` takes."""
+        return action
+
+    def env_actions(self, chosen: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+        """Chosen tree actions [B, A] -> env actions [B, T, 2] (skills) or [B, 2] (per step)."""
+        raise NotImplementedError
+
+    def children_log_prob(self, net: MuZeroNet, policy: Tensor, children: Tensor) -> Tensor:
+        """Network log-probability [B, K] of stored children [B, K, A] (the policy loss)."""
+        return net.policy_log_prob(policy, children)
+
+    def entropy(self, net: MuZeroNet, policy: Tensor, samples: int, gen: torch.Generator | None = None) -> Tensor:
+        return net.policy_distribution(policy).entropy(samples, gen)
+
+
+def sample_mixture(policy: Tensor, num_components: int, dim: int, k: int, gen: torch.Generator | None,
+                   squash: bool = True) -> Tensor:
+    """k draws [B, k, D] from the (tanh) Gaussian mixture of flat policy params [B, M + 2MD].
+
+    The same distribution as ``MuZeroNet.sample_children`` without the log-densities the inner
+    nodes do not need (their prior is uniform): 7 tensor ops, ~3x cheaper at B = 1.
+    """
+    b, m, d = policy.shape[0], num_components, dim
+    comp = torch.multinomial(torch.softmax(policy[:, :m], -1), k, replacement=True, generator=gen)  # [B, k]
+    picked = policy[:, m:].view(b, 2, m, d).gather(2, comp.view(b, 1, k, 1).expand(b, 2, k, d))  # [B, 2, k, D]
+    u = torch.addcmul(picked[:, 0], picked[:, 1].exp(), torch.randn(b, k, d, generator=gen, dtype=policy.dtype))
+    return torch.tanh(u) if squash else u
+
+
+class _ContinuousAdapter(ActionAdapter):
+    def expand(self, net, policy, k, gen):
+        spec = net.policy_spec
+        actions = sample_mixture(policy, spec.num_components, spec.action_dim, k, gen, spec.squash)
+        # beta = pi: Sampled MuZero's prior (beta_hat / beta) pi is 1/K per sample (uniform logits)
+        return actions.numpy(), _zeros(policy.shape[0], k), None
+
+
+class LatentSkillAdapter(_ContinuousAdapter):
+    """EMTS: children are latent skills z in (-1, 1)^d, decoded to T actions with the current speed."""
+
+    name = "emts"
+    uses_experts = True
+
+    def __init__(self, decoder, experts):
+        self.decoder = decoder
+        self.experts = experts
+        self.action_width = int(decoder.latent_dim)
+        # the brief's interface names it ``horizon``; emts.skills.vae's decoder calls it ``T``
+        self.decision_steps = int(getattr(decoder, "horizon", None) or decoder.T)
+        self._actions = getattr(decoder, "actions", None)  # (z [B, d], v0 [B]) -> actions [B, T, 2]
+        if experts is not None and int(experts.latent_dim) != self.action_width:
+            raise ValueError(f"experts give {experts.latent_dim}-d latents, the decoder takes {self.action_width}-d")
+
+    def network_config(self, base: NetworkConfig) -> NetworkConfig:
+        return dataclasses.replace(base, action_kind="continuous", action_dim=self.action_width, squash=True)
+
+    def root_children(self, net, out, obs, speeds, k, gen, rng, params):
+        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``; prior from ``P_adj`` (see ``root_prior``)."""
+        latents = self.experts.latents(obs, speeds)  # [B, N, d]
+        net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
+        exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
+        z, source = emts_root_sampling_mixture(net_z.numpy(), exp_z.numpy(), params.alpha, rng)
+        z = np.ascontiguousarray(z, dtype=np.float32)
+        zt = torch.from_numpy(z)
+        log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
+        log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
+        logits = root_prior(log_f, log_e, params)
+        w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
+        log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
+        return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
+
+    def env_actions(self, chosen, speeds):
+        z = torch.from_numpy(np.ascontiguousarray(chosen, dtype=np.float32))
+        v0 = torch.as_tensor(speeds, dtype=torch.float32)
+        # acting needs the actions only: skip the decoder's state rollout when it offers that
+        actions = self._actions(z, v0) if self._actions is not None else self.decoder.decode(z, v0)[0]
+        return actions.numpy().astype(np.float64)
+
+
+def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -> np.ndarray:
+    """EMTS root prior logits [B, K] over K children drawn from the root sampling mixture beta.
+
+    ``log P_adj = log(gamma max_n pi_n + (1 - gamma) f)`` (paper eq. 4). With
+    ``prior_correction="sampled_muzero"`` the prior is Sampled MuZero's
+    ``(beta_hat / beta) P_adj`` with ``beta = alpha mean_n pi_n + (1 - alpha) f`` (the density
+    the children were drawn from) and ``beta_hat = 1/K`` per sample. Why: the K children are
+    already concentrated where beta is high, so using ``P_adj`` directly would count that
+    density twice (roughly ``beta * P_adj``); the correction makes the prior mass of a region
+    approximate ``P_adj`` itself. Special cases: ``alpha = gamma = 0`` gives the uniform prior
+    of Sampled MuZero; ``alpha = gamma`` with one expert gives uniform too (sampling already
+    follows P_adj). ``prior_correction="none"`` passes ``log P_adj`` as is.
+    """
+    log_adj = emts_root_prior(log_f, log_experts, params.gamma, normalize_terms=params.normalize_terms)
+    if params.prior_correction == "none":
+        return log_adj
+    log_beta = emts_root_sampling_log_density(log_f, log_experts, params.alpha)
+    k = log_f.shape[1]
+    logits, _ = sampled_muzero_prior(log_adj, log_beta, np.broadcast_to(np.arange(k), log_f.shape), duplicates="split")
+    return logits
+
+
+class ContinuousActionAdapter(_ContinuousAdapter):
+    """Sampled MuZero, continuous: per-step ``[throttle, steer]`` from a tanh-squashed Gaussian."""
+
+    name = "smz-continuous"
+    action_width = 2
+
+    def network_config(self, base: NetworkConfig) -> NetworkConfig:
+        return dataclasses.replace(base, action_kind="continuous", action_dim=2, num_components=1, squash=True)
+
+    def env_actions(self, chosen, speeds):
+        return np.asarray(chosen, dtype=np.float64).reshape(-1, 2)
+
+
+class _DiscreteAdapter(ActionAdapter):
+    action_width = 1
+    num_actions = 49
+
+    def network_config(self, base: NetworkConfig) -> NetworkConfig:
+        return dataclasses.replace(base, action_kind="discrete", num_actions=self.num_actions)
+
+    def net_action(self, action: Tensor) -> Tensor:
+        return action[:, 0].long()
+
+    def env_actions(self, chosen, speeds):
+        idx = np.asarray(chosen).reshape(-1).astype(np.int64)
+        return np.stack([DISCRETE_LEVELS[idx // 7], DISCRETE_LEVELS[idx % 7]], axis=-1)
+
+    def children_log_prob(self, net, policy, children):
+        return torch.log_softmax(policy, dim=-1).gather(1, children[..., 0].long())
+
+
+class FullExpansionAdapter(_DiscreteAdapter):
+    """MuZero: every node has all 49 actions as children; prior = softmax of the policy logits."""
+
+    name = "muzero"
+
+    def num_children(self, k: int) -> int:
+        return self.num_actions
+
+    def expand(self, net, policy, k, gen):
+        b = policy.shape[0]
+        actions = np.broadcast_to(np.arange(self.num_actions, dtype=np.float32)[None, :, None], (b, self.num_actions, 1))
+        return actions, policy.double().numpy(), None
+
+
+class SampledDiscreteAdapter(_DiscreteAdapter):
+    """Sampled MuZero, discrete: K draws with replacement from pi; prior beta_hat = count / K,
+    duplicates merged into their first copy (``sampled_muzero_prior``, beta = pi)."""
+
+    name = "smz-discrete"
+
+    def expand(self, net, policy, k, gen):
+        idx, logp = net.sample_children(policy, k, gen, replacement=True)
+        lp = logp.double().numpy()
+        logits, valid = sampled_muzero_prior(lp, lp, idx.numpy(), duplicates="merge")
+        return idx.numpy().astype(np.float32)[..., None], logits, valid
+
+
+_ZEROS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _zeros(b: int, k: int) -> np.ndarray:
+    z = _ZEROS.get((b, k))
+    if z is None:
+        z = _ZEROS[(b, k)] = np.zeros((b, k))  # shared: the search only reads prior logits
+    return z
+
+
+def make_adapter(algo: str, decoder=None, experts=None) -> ActionAdapter:
+    from emts.errors import UserError
+
+    if algo == "emts":
+        return LatentSkillAdapter(decoder, experts)
+    if algo == "smz-continuous":
+        return ContinuousActionAdapter()
+    if algo == "smz-discrete":
+        return SampledDiscreteAdapter()
+    if algo == "muzero":
+        return FullExpansionAdapter()
+    if algo == "efficient-imitate":
+        raise UserError("--algo efficient-imitate is not implemented yet (hooks: adapters.ActionAdapter.expand, "
+                        "losses.LossTerm, replay batch mixing); use emts, muzero, smz-discrete or smz-continuous")
+    raise UserError(f"unknown algo {algo!r}")

@@ -1,0 +1,93 @@
+"""Trained agents for ``emts evaluate --policy RUN_DIR`` (and ``emts.evaluation.agents.make_agent``).
+
+``load_trained_agent(path)`` accepts a run directory (its latest checkpoint), a checkpoint
+directory, or a checkpoint's ``model.safetensors``. The agent plans greedily (temperature 0,
+no root noise) with the run's search settings and the expert schedule values of the
+checkpoint, and returns a skill ``[T, 2]`` (EMTS) or one action ``[2]`` (per-step baselines).
+Loading reads safetensors and JSON only (no pickle).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from emts.errors import UserError
+
+
+def _checkpoint_dir(path: Path) -> Path:
+    from emts.training.checkpoint import latest_checkpoint
+
+    if path.is_file():
+        if path.name != "model.safetensors":
+            raise UserError(f"{path} is not a training checkpoint (expected a run directory, a checkpoint directory "
+                            "or its model.safetensors)")
+        return path.parent
+    if (path / "state.json").is_file():
+        return path
+    ckpt = latest_checkpoint(path)
+    if ckpt is None:
+        raise UserError(f"{path} holds no training checkpoint yet")
+    return ckpt
+
+
+def current_speed(env) -> float:
+    """Ego speed in m/s of a DrivingEnv (``env.vehicle.speed``) or of the toy env (``env.speed_mps``)."""
+    s = getattr(env, "speed_mps", None)
+    if s is not None:
+        return float(s)
+    try:
+        return float(env.vehicle.speed)
+    except AttributeError:
+        return 0.0
+
+
+class TrainedAgent:
+    """A checkpointed network + search acting greedily on one env."""
+
+    def __init__(self, actor, params, name: str, decision_steps: int, obs_shape: tuple[int, ...] = (),
+                 scenario: str = ""):
+        self.actor = actor
+        self.obs_shape = tuple(obs_shape)
+        self.scenario = scenario
+        self.params = params
+        self.name = name
+        self.decision_steps = decision_steps
+
+    def reset(self, env, seed: int) -> None:
+        self.actor.rng = np.random.default_rng(seed)  # same seed -> same episode
+        self.actor.gen.manual_seed(int(seed))
+
+    def act(self, obs, env) -> np.ndarray:
+        if self.obs_shape and tuple(np.shape(obs)) != self.obs_shape:
+            raise UserError(f"agent {self.name} was trained on {self.scenario} with observations {list(self.obs_shape)}; "
+                            f"this env gives {list(np.shape(obs))}")
+        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params)
+        return plan.env_actions[0]
+
+
+def load_trained_agent(path: str | Path) -> TrainedAgent:
+    import torch
+
+    from emts.config import from_dict
+    from emts.networks.muzero import MuZeroNet
+    from emts.training import build
+    from emts.training.actor import ActParams, Actor, search_settings
+    from emts.training.config import TrainConfig
+
+    torch.set_num_threads(1)
+    ckpt = _checkpoint_dir(Path(path))
+    try:
+        state = json.loads((ckpt / "state.json").read_text())
+    except (OSError, ValueError):
+        raise UserError(f"checkpoint state {ckpt / 'state.json'} is missing or corrupt") from None
+    cfg = from_dict(TrainConfig, state["config"])
+    parts = build.build_parts(cfg)
+    net = MuZeroNet.load(ckpt / "model.safetensors", expected=parts.network_config).eval()
+    actor = Actor(net, parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
+    steps = int(state["counters"]["env_steps"])
+    params = ActParams(root=build.root_params(cfg, steps), temperature=0.0, noise=False)
+    return TrainedAgent(actor, params, f"{cfg.algo}@{steps}", parts.adapter.decision_steps, build.obs_shape(cfg),
+                        cfg.scenario)

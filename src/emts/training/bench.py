@@ -1,0 +1,196 @@
+"""``emts bench plan`` and ``emts bench selfplay``.
+
+* plan: one planning decision with the real network (random weights, or ``--checkpoint``):
+  initial inference, experts and root composition, ``S`` simulations of K children, action
+  choice and skill decoding, at batch ``B``. Median milliseconds per decision over
+  ``--repeats`` decisions after a warm-up (the best of ``--rounds`` such medians, so other
+  processes on a shared machine inflate it less), and root-simulations per second (``B * S / t``).
+* selfplay: env steps per second of self-play collection (search + env workers + replay
+  writes, no learning) next to bare MetaDrive (``TopDownMetaDrive`` stepped in a loop with a
+  constant action) in the same number of worker processes, and their ratio. Engine start-up
+  is excluded from both.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from functools import partial
+
+import numpy as np
+
+
+def bench_plan(cfg, batch: int, repeats: int = 50, warmup: int = 5, checkpoint: str | None = None,
+               rounds: int = 3) -> dict:
+    import torch
+
+    from emts.training import build
+    from emts.training.actor import ActParams, Actor, search_settings
+
+    torch.set_num_threads(cfg.threads)
+    parts = build.build_parts(cfg)
+    net = build.new_network(cfg, parts, cfg.seed)
+    if checkpoint:
+        from emts.training.agent import load_trained_agent
+
+        net = load_trained_agent(checkpoint).actor.net
+    settings = search_settings(cfg, parts.adapter)
+    actor = Actor(net.eval(), parts.adapter, settings, seed=cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    obs = rng.integers(0, 256, size=(batch, *build.obs_shape(cfg)), dtype=np.uint8)
+    speeds = rng.uniform(0.0, 10.0, size=batch)
+    params = ActParams(root=build.root_params(cfg, 0), temperature=1.0, noise=cfg.search.exploration_fraction > 0)
+    for _ in range(warmup):
+        actor.plan(obs, speeds, params)
+    # best of `rounds` medians: robust to other processes on a shared machine (as networks.bench)
+    best, times = float("inf"), []
+    for _ in range(rounds):
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            actor.plan(obs, speeds, params)
+            ts.append(time.perf_counter() - t)
+        if np.median(ts) < best:
+            best, times = float(np.median(ts)), ts
+    med = best
+    from emts.networks.muzero import count_parameters
+    from emts.training.components import component_name
+
+    return {"bench": "plan", "algo": cfg.algo, "batch": batch, "simulations": settings.num_simulations,
+            "samples": settings.num_samples, "repeats": repeats, "rounds": rounds, "median_ms": 1e3 * med,
+            "p10_ms": 1e3 * float(np.percentile(times, 10)), "p90_ms": 1e3 * float(np.percentile(times, 90)),
+            "root_simulations_per_second": batch * settings.num_simulations / med,
+            "decisions_per_second": batch / med, "network_parameters": count_parameters(net),
+            "torch_threads": torch.get_num_threads(), "load_average_1min": _load(),
+            "decoder": component_name(parts.decoder) if parts.decoder is not None else None,
+            "experts": component_name(parts.experts) if parts.experts is not None else None}
+
+
+# -- self-play vs bare MetaDrive -------------------------------------------------------------------
+
+
+def _bare_env(env_cfg):
+    from emts.envs.offline import prepare_metadrive
+    from emts.envs.scenarios import metadrive_config
+
+    prepare_metadrive()
+    from metadrive.envs.top_down_env import TopDownMetaDrive
+
+    env = TopDownMetaDrive(metadrive_config(env_cfg))
+    env.reset(seed=env_cfg.eval_seed_start)
+    return env
+
+
+def _bare_steps(env, steps: int, seed: int) -> float:
+    """Step a bare MetaDrive ``steps`` times (constant half throttle); returns elapsed seconds."""
+    t0 = time.perf_counter()
+    s = seed
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step([0.0, 0.5])
+        if term or trunc:
+            s += 1
+            env.reset(seed=s)
+    return time.perf_counter() - t0
+
+
+class _BareSegments:
+    """N bare-MetaDrive worker processes; ``rate(steps_per_worker)`` times one parallel segment."""
+
+    def __init__(self, env_cfg, workers: int):
+        from emts.envs.vector import ProcessVectorEnv
+
+        self.env_cfg, self.workers = env_cfg, workers
+        self.venv = ProcessVectorEnv(partial(_bare_env, env_cfg), workers)
+        self.round = 0
+
+    def rate(self, steps_per_worker: int) -> float:
+        self.round += 1
+        seeds = [self.env_cfg.eval_seed_start + 100 * i + 10 * self.round for i in range(self.workers)]
+        t0 = time.perf_counter()
+        res = self.venv.call(_bare_steps, [(steps_per_worker, s) for s in seeds])
+        wall = time.perf_counter() - t0
+        if not all(ok for ok, _ in res):
+            raise RuntimeError(f"bare MetaDrive worker failed: {res}")
+        return self.workers * steps_per_worker / wall
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+class _SelfPlaySegments:
+    """Self-play collection (no learning) over N env workers; ``rate(steps)`` times one segment."""
+
+    def __init__(self, cfg):
+        import torch
+
+        from emts.training import build
+        from emts.training.actor import ActParams, Actor, search_settings
+        from emts.training.replay import ReplayBuffer
+        from emts.training.selfplay import Collector
+
+        torch.set_num_threads(cfg.threads)
+        parts = build.build_parts(cfg)
+        net = build.new_network(cfg, parts, cfg.seed).eval()
+        settings = search_settings(cfg, parts.adapter)
+        actor = Actor(net, parts.adapter, settings, seed=cfg.seed)
+        spec = build.replay_spec(cfg, parts, settings.num_samples)
+        self.replay = ReplayBuffer(spec, 20_000)
+        seed_rng = np.random.default_rng(cfg.seed)
+        limit = build.train_seed_limit(cfg)
+        self.pool = build.make_pool(cfg, cfg.selfplay.workers)
+        self.col = Collector(self.pool, actor, spec, cfg.selfplay.groups, lambda: int(seed_rng.integers(0, limit)),
+                             lambda traj, stats: self.replay.add(traj), cfg.targets.timeout_is_terminal)
+        self.params = ActParams(root=build.root_params(cfg, 0), temperature=1.0,
+                                noise=cfg.search.exploration_fraction > 0)
+        self.col.start(self.params)
+        for g in range(len(self.col.groups)):  # warm-up round (numba, first decisions)
+            self.col.step_group(g, self.params)
+        self.decisions = 0
+
+    def rate(self, steps: int) -> float:
+        done = 0
+        t0 = time.perf_counter()
+        while done < steps:
+            for g in range(len(self.col.groups)):
+                rs = self.col.step_group(g, self.params)
+                done += rs.env_steps
+                self.decisions += rs.decisions
+        return done / (time.perf_counter() - t0)
+
+    def close(self) -> None:
+        self.col.close()
+        self.pool.close()
+
+
+def bench_selfplay(cfg, steps: int, rounds: int = 3) -> dict:
+    """Alternating segments of ``steps`` env steps (bare, self-play, bare, ...) so machine drift hits both."""
+    from emts.training.build import env_config
+
+    workers = cfg.selfplay.workers
+    load0 = _load()
+    sp = _SelfPlaySegments(cfg)
+    bare = _BareSegments(env_config(cfg), workers)
+    try:
+        bare.rate(20)  # warm-up
+        sp_rates, bare_rates = [], []
+        for _ in range(rounds):
+            bare_rates.append(bare.rate(max(1, steps // workers)))
+            sp_rates.append(sp.rate(steps))
+    finally:
+        sp.close()
+        bare.close()
+    ratios = [a / b for a, b in zip(sp_rates, bare_rates)]
+    return {"bench": "selfplay", "algo": cfg.algo, "scenario": cfg.scenario, "workers": workers,
+            "groups": cfg.selfplay.groups, "simulations": cfg.search.num_simulations, "samples": cfg.search.num_samples,
+            "steps_per_segment": steps, "rounds": rounds,
+            "selfplay_env_steps_per_s": float(np.median(sp_rates)), "bare_metadrive_steps_per_s": float(np.median(bare_rates)),
+            "ratio": float(np.median(ratios)), "ratios": [round(r, 3) for r in ratios],
+            "load_average_1min": [load0, _load()], "cpus": os.cpu_count()}
+
+
+def _load() -> float:
+    """1-minute load average: on a shared machine, other processes' load shapes both rates."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return float("nan")

@@ -1,0 +1,167 @@
+"""``emts train`` and ``emts bench plan`` / ``emts bench selfplay``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from emts.errors import UserError
+
+_SECTIONS = ("env", "toy", "network", "search", "experts", "skills", "temperature", "targets", "learner", "replay",
+             "selfplay", "eval", "checkpoint", "log")
+
+
+def _add_section_flags(p: argparse.ArgumentParser) -> None:
+    import dataclasses
+
+    from emts.config import add_config_args
+    from emts.training.config import TrainConfig
+
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in _SECTIONS:
+            add_config_args(p, f.default_factory, prefix=f"{f.name}.", config_flag=False)
+
+
+class _LazyFlagsParser(argparse.ArgumentParser):
+    """The ``train`` parser: its ~150 config flags need the config classes (which import torch),
+    so they are added when ``train`` is actually parsed, keeping ``emts --help`` fast."""
+
+    _flags_added = False
+
+    def parse_known_args(self, args=None, namespace=None):
+        if not self._flags_added:
+            self._flags_added = True
+            _add_section_flags(self)
+        return super().parse_known_args(args, namespace)
+
+
+def load_train_config(args, *, algo: str | None = None, scenario: str | None = None):
+    """TrainConfig = defaults < algo/scenario preset < --config YAML < flags."""
+    from emts.config import _set_nested, from_dict, overrides_from_args, parse_override, read_yaml
+    from emts.training.config import TrainConfig
+    from emts.training.names import ALGOS, TRAIN_SCENARIOS
+    from emts.training.presets import merge, preset_for
+
+    yaml_data = read_yaml(args.config_file) if getattr(args, "config_file", None) else {}
+    algo = algo or getattr(args, "algo", None) or yaml_data.get("algo", "emts")
+    scenario = scenario or getattr(args, "scenario", None) or yaml_data.get("scenario", "highway")
+    if algo not in ALGOS:
+        raise UserError(f"unknown algo {algo!r}; choose one of: {', '.join(ALGOS)}")
+    if scenario not in TRAIN_SCENARIOS:
+        raise UserError(f"unknown scenario {scenario!r}; choose one of: {', '.join(TRAIN_SCENARIOS)}")
+    data = merge(preset_for(algo, scenario), yaml_data)
+    data["algo"], data["scenario"] = algo, scenario
+    for o in overrides_from_args(args, ""):
+        _set_nested(data, *parse_override(o))
+    for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads")):
+        if getattr(args, attr, None) is not None:
+            data[key] = getattr(args, attr)
+    return from_dict(TrainConfig, data)
+
+
+def cmd_train(args) -> int:
+    from pathlib import Path
+
+    if args.resume:
+        extra = [k for k in vars(args) if k.startswith("cfg::") and not k.startswith("cfg::log.")] + [
+            n for n in ("algo", "scenario", "config_file", "seed", "threads") if getattr(args, n, None) is not None]
+        if extra or args.out:
+            raise UserError("--resume continues a run with its own config; only --env-steps and --log.* may be given "
+                            "with it")
+        from emts.config import overrides_from_args, parse_override
+        from emts.training.trainer import resume
+
+        log = dict(parse_override(o) for o in overrides_from_args(args, "log."))
+        res = resume(args.resume, args.env_steps, log)
+    else:
+        cfg = load_train_config(args)
+        if cfg.algo == "efficient-imitate":
+            from emts.training.adapters import make_adapter
+
+            make_adapter(cfg.algo)  # raises the "not implemented yet" UserError
+        out = Path(args.out) if args.out else Path("runs") / f"{cfg.algo}_{cfg.scenario}_seed{cfg.seed}"
+        from emts.training.trainer import train
+
+        res = train(cfg, out)
+    last = res.evals[-1] if res.evals else {}
+    sys.stdout.write(f"trained {res.counters.env_steps} env steps, {res.counters.learner_steps} learner steps; "
+                     f"last evaluation: success {last.get('success_rate', float('nan')):.2f}, "
+                     f"completion {last.get('completion_rate', float('nan')):.2f}, "
+                     f"return {last.get('mean_return', float('nan')):.1f}; run in {res.run_dir}\n")
+    return 0
+
+
+def register(sub) -> None:
+    from emts.training.names import ALGOS, TRAIN_SCENARIOS
+
+    p = sub.add_parser("train", help="train EMTS or a baseline (self-play + learner), or resume a run",
+                       description="Train with self-play in worker processes; evaluate greedily on held-out seeds; "
+                                   "checkpoint; resume with --resume DIR.")
+    p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default: emts)")
+    p.add_argument("--scenario", choices=TRAIN_SCENARIOS, default=None, help="highway, roundabout, intersection or toy")
+    p.add_argument("--env-steps", dest="env_steps", type=int, default=None, help="environment steps to train for")
+    p.add_argument("--out", default=None, help="run directory (default runs/ALGO_SCENARIO_seedS)")
+    p.add_argument("--seed", type=int, default=None, help="run seed")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--config", dest="config_file", default=None, metavar="YAML", help="YAML config (see configs/)")
+    p.__class__ = _LazyFlagsParser  # the --section.key flags are added on first parse
+    p.set_defaults(func=cmd_train)
+
+
+# -- benchmarks ----------------------------------------------------------------------------------
+
+
+def cmd_bench_plan(args) -> int:
+    from emts.cli import print_result
+    from emts.training.bench import bench_plan
+
+    cfg = load_train_config(args, scenario=args.scenario)
+    from emts.config import replace
+
+    cfg = replace(cfg, search=replace(cfg.search, num_simulations=args.simulations, num_samples=args.samples))
+    res = bench_plan(cfg, args.batch, args.repeats, checkpoint=args.checkpoint, rounds=args.rounds)
+    print_result(res, args.json)
+    return 0
+
+
+def cmd_bench_selfplay(args) -> int:
+    from emts.cli import print_result
+    from emts.config import replace
+    from emts.training.bench import bench_selfplay
+
+    cfg = load_train_config(args, scenario=args.scenario)
+    if cfg.is_toy:
+        raise UserError("bench selfplay compares with bare MetaDrive; choose highway, roundabout or intersection")
+    cfg = replace(cfg, selfplay=replace(cfg.selfplay, workers=args.workers, groups=args.groups),
+                  search=replace(cfg.search, num_simulations=args.simulations, num_samples=args.samples))
+    print_result(bench_selfplay(cfg, args.steps, args.rounds), args.json)
+    return 0
+
+
+def register_bench(bench) -> None:
+    from emts.training.names import ALGOS
+
+    p = bench.add_parser("plan", help="time one planning decision with the real network (median ms, root-sims/s)")
+    p.add_argument("--algo", choices=ALGOS, default="emts")
+    p.add_argument("--scenario", default="highway")
+    p.add_argument("--batch", type=int, default=1, help="roots planned together (B)")
+    p.add_argument("--simulations", type=int, default=100)
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=50, help="timed decisions per round")
+    p.add_argument("--rounds", type=int, default=3, help="rounds; the best round median is reported")
+    p.add_argument("--checkpoint", default=None, help="use a trained run's network (default: random weights)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_plan, config_file=None)
+
+    p = bench.add_parser("selfplay", help="self-play env steps/s vs bare MetaDrive in the same number of processes")
+    p.add_argument("--algo", choices=ALGOS, default="emts")
+    p.add_argument("--scenario", default="highway")
+    p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--groups", type=int, default=2, help="pipelined env groups")
+    p.add_argument("--steps", type=int, default=1000, help="env steps per timed segment (after a warm-up round)")
+    p.add_argument("--rounds", type=int, default=3, help="alternating bare / self-play segments")
+    p.add_argument("--simulations", type=int, default=100)
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_selfplay, config_file=None)

@@ -1,0 +1,59 @@
+"""Periodic greedy evaluation on held-out seeds, batched over an env pool."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from emts.training.actor import ActParams, Actor
+
+
+def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams) -> dict:
+    """Run one episode per seed (greedy: temperature 0, no noise); the pool's envs take seeds in turn."""
+    params = params._replace(temperature=0.0, noise=False)
+    n_envs = min(pool.num_envs, len(seeds))
+    queue = list(seeds)[::-1]
+    active: dict[int, dict] = {}
+    results = []
+
+    def start(indices: list[int]) -> None:
+        s = [queue.pop() for _ in indices]
+        obs, infos = pool.reset(s, indices)
+        for j, i in enumerate(indices):
+            active[i] = {"seed": s[j], "obs": obs[j], "speed": float(infos[j].get("speed_mps", 0.0)), "ret": 0.0,
+                         "steps": 0}
+
+    start(list(range(n_envs)))
+    while active:
+        idx = sorted(active)
+        plan = actor.plan(np.stack([active[i]["obs"] for i in idx]), np.array([active[i]["speed"] for i in idx]), params)
+        # no auto-reset: finished envs take the next queued seed below
+        pool.send_step(idx, plan.env_actions, [None] * len(idx))
+        obs, rew, term, trunc, infos = pool.recv_step(idx)
+        restart = []
+        for j, i in enumerate(idx):
+            ep, info = active[i], infos[j]
+            ep["ret"] += float(rew[j])
+            ep["steps"] += int(info.get("skill_steps", 1))
+            ep["obs"], ep["speed"] = obs[j], float(info.get("speed_mps", 0.0))
+            if term[j] or trunc[j]:
+                results.append({"seed": ep["seed"], "return": ep["ret"], "steps": ep["steps"],
+                                "failed": "worker_failure" in info,
+                                **{k: info.get(k, False) for k in ("success", "crash", "out_of_road", "timeout")},
+                                "route_completion": float(info.get("route_completion", 0.0))})
+                del active[i]
+                if queue:
+                    restart.append(i)
+        if restart:
+            start(restart)
+    return summarize(results)
+
+
+def summarize(results: list[dict]) -> dict:
+    ok = [r for r in results if not r["failed"]] or results
+    mean = lambda k: float(np.mean([float(r[k]) for r in ok])) if ok else 0.0  # noqa: E731
+    return {"episodes": len(ok), "success_rate": mean("success"), "completion_rate": mean("route_completion"),
+            "crash_rate": mean("crash"), "out_of_road_rate": mean("out_of_road"), "timeout_rate": mean("timeout"),
+            "mean_return": mean("return"), "mean_episode_steps": mean("steps"),
+            "worker_failures": sum(bool(r["failed"]) for r in results)}

@@ -1,0 +1,424 @@
+"""The training loop: pipelined self-play, a learner at a fixed replay ratio, evaluation,
+checkpoints, logs; resumable after any interruption (SIGKILL included).
+
+One process plans for every env (batched search), trains, evaluates and checkpoints; envs run
+in worker processes (MetaDrive) or in process (toy). Per env group round:
+
+1. ``Collector.step_group``: wait for the group's skills, store finished episodes, plan and
+   send the next decisions (the other groups' workers keep stepping meanwhile);
+2. learner updates owed by the replay ratio (``ratio * new decisions / batch``, at most
+   ``max_updates_per_round`` at once) -- they too overlap the workers' env steps;
+3. logging; evaluation and checkpoint when due.
+
+Counters, schedules (functions of env steps), RNG states, optimiser and replay are all in
+the checkpoint, so ``emts train --resume DIR`` continues where the last checkpoint was taken.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from emts.config import from_dict, to_dict
+from emts.errors import UserError
+from emts.training import build
+from emts.training.actor import ActParams, Actor, search_settings
+from emts.training.checkpoint import (
+    checkpoints_dir,
+    kept_checkpoint_states,
+    latest_checkpoint,
+    load_optimizer,
+    read_training_checkpoint,
+    save_training_checkpoint,
+)
+from emts.training.config import TrainConfig
+from emts.training.evaluator import evaluate_greedy
+from emts.training.learner import Learner, TrainingDiverged
+from emts.training.metrics import EVAL_FIELDS, CsvLog, TensorBoard, plot_learning_curve
+from emts.training.replay import ReplayBuffer, ReplayStore
+from emts.training.selfplay import Collector, EpisodeStats
+from emts.training.targets import make_unroll_batch
+
+STATE_FORMAT = 1
+TRAIN_FIELDS = ("env_steps", "decisions", "episodes", "learner_steps", "wall_s", "env_steps_per_s", "replay_decisions",
+                "loss_total", "loss_value", "loss_reward", "loss_policy", "entropy", "train_return", "train_success",
+                "train_completion", "gamma", "alpha", "temperature", "replay_ratio")
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    decisions: int = 0
+    episodes: int = 0
+    learner_steps: int = 0
+    samples_trained: int = 0
+    update_debt: float = 0.0
+    wall_s: float = 0.0  # summed over all sessions of the run
+    last_eval_steps: int = -1
+    last_ckpt_steps: int = -1
+    sessions: int = 0
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    counters: Counters
+    evals: list[dict] = field(default_factory=list)
+
+
+def _gen_state(g: torch.Generator) -> torch.Tensor:
+    return g.get_state()
+
+
+class Trainer:
+    """Build with :meth:`create` (new run) or :meth:`resume` (existing run directory)."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, state: dict | None = None, ckpt_path: Path | None = None):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        torch.set_num_threads(cfg.threads)
+        self.parts = build.build_parts(cfg)
+        self.adapter = self.parts.adapter
+        self.settings = search_settings(cfg, self.adapter)
+        self.net = build.new_network(cfg, self.parts, cfg.seed)
+        self.learner = Learner(self.net, self.adapter, cfg.learner, cfg.experts.aux_loss_weight if cfg.algo == "emts" else 0.0,
+                               seed=cfg.seed)
+        self.actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 1)
+        self.eval_actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 2)
+        self.sample_rng = np.random.default_rng(cfg.seed + 3)
+        self.seed_rng = np.random.default_rng(cfg.seed + 4)
+        self.spec = build.replay_spec(cfg, self.parts, self.settings.num_samples)
+        self.store = ReplayStore(self.run_dir / "replay")
+        self.replay = ReplayBuffer(self.spec, cfg.replay.capacity_decisions)
+        self.counters = Counters()
+        self.evals: list[dict] = []
+        if state is not None:
+            self._restore(state, ckpt_path)
+        self.policy_kind = cfg.targets.policy_target if self.adapter.uses_experts else "visits"
+        self.train_log = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
+        self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
+        self.recent: deque[EpisodeStats] = deque(maxlen=50)
+        self.last_losses: dict[str, float] = {}
+        self.pool = None
+        self.eval_pool = None
+        self.collector = None
+        self.tb = None
+        self._t0 = time.perf_counter()
+        self._wall0 = self.counters.wall_s
+        self._ckpt_time = time.perf_counter()
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def create(cls, cfg: TrainConfig, run_dir: str | Path) -> "Trainer":
+        run_dir = Path(run_dir)
+        if latest_checkpoint(run_dir) is not None:
+            raise UserError(f"{run_dir} already holds a training run; continue it with `emts train --resume {run_dir}` "
+                            "or choose another --out")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        from emts.utils.io import atomic_write_json
+
+        atomic_write_json(run_dir / "config.json", to_dict(cfg))
+        for stale in ("train.csv", "eval.csv"):
+            (run_dir / stale).unlink(missing_ok=True)
+        return cls(cfg, run_dir)
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, env_steps: int | None = None, log: dict | None = None) -> "Trainer":
+        """Continue the run in ``run_dir``; ``env_steps`` may extend its budget, ``log`` change its logging."""
+        run_dir = Path(run_dir)
+        if not run_dir.is_dir():
+            raise UserError(f"cannot resume: {run_dir} is not a directory")
+        ckpt = latest_checkpoint(run_dir)
+        if ckpt is None:
+            cfg_file = run_dir / "config.json"
+            if not cfg_file.is_file():
+                raise UserError(f"cannot resume: {run_dir} holds no training run (no config.json, no checkpoint)")
+            cfg = _with_changes(from_dict(TrainConfig, json.loads(cfg_file.read_text())), env_steps, log)
+            sys.stderr.write(f"emts: note: {run_dir} has no checkpoint yet; starting it again from scratch\n")
+            for stale in ("train.csv", "eval.csv"):
+                (run_dir / stale).unlink(missing_ok=True)
+            return cls(cfg, run_dir)
+        state, _, _ = read_training_checkpoint(ckpt)
+        cfg = _with_changes(from_dict(TrainConfig, state["config"]), env_steps, log)
+        # a checkpoint directory newer than the one named by latest.json is an interrupted write
+        for d in checkpoints_dir(run_dir).glob("ckpt_*"):
+            if d.is_dir() and d.name > ckpt.name:
+                import shutil
+
+                shutil.rmtree(d, ignore_errors=True)
+        return cls(cfg, run_dir, state, ckpt)
+
+    def _restore(self, state: dict, ckpt: Path) -> None:
+        if state.get("format") != STATE_FORMAT:
+            raise UserError(f"checkpoint {ckpt} has state format {state.get('format')!r}, expected {STATE_FORMAT}")
+        from emts.networks.muzero import MuZeroNet
+
+        net = MuZeroNet.load(ckpt / "model.safetensors", expected=self.parts.network_config)
+        self.net.load_state_dict(net.state_dict())
+        _, tensors, meta = read_training_checkpoint(ckpt)
+        load_optimizer(self.learner.optimizer, tensors, meta)
+        self.actor.gen.set_state(tensors["rng.actor"])
+        self.eval_actor.gen.set_state(tensors["rng.eval_actor"])
+        self.learner.gen.set_state(tensors["rng.learner"])
+        torch.set_rng_state(tensors["rng.torch_global"])
+        rng = state["rng"]
+        for gen, key in ((self.actor.rng, "actor"), (self.eval_actor.rng, "eval_actor"), (self.sample_rng, "sample"),
+                         (self.seed_rng, "seeds")):
+            gen.bit_generator.state = rng[key]
+        self.counters = Counters(**state["counters"])
+        self.learner.steps = self.counters.learner_steps
+        was, now = state.get("components", {}), self.component_names()
+        if was and was != now:
+            sys.stderr.write(f"emts: note: this run was trained with {was}, it continues with {now}\n")
+        self.evals = list(state.get("evals", []))
+        self.replay = self.store.restore(state["replay"], self.cfg.replay.capacity_decisions)
+
+    # -- schedules -------------------------------------------------------------------------
+    def act_params(self, noise: bool = True) -> ActParams:
+        t = self.counters.env_steps
+        return ActParams(root=build.root_params(self.cfg, t), temperature=self.cfg.temperature.value(t),
+                         noise=noise and self.cfg.search.exploration_fraction > 0)
+
+    def schedule_values(self) -> dict[str, float]:
+        t = self.counters.env_steps
+        return {"gamma": self.cfg.experts.gamma.value(t), "alpha": self.cfg.experts.alpha.value(t),
+                "temperature": self.cfg.temperature.value(t)}
+
+    # -- pieces of the loop ----------------------------------------------------------------
+    def _on_trajectory(self, traj, stats: EpisodeStats) -> None:
+        self.replay.add(traj)
+        self.recent.append(stats)
+        self.counters.episodes += 1
+
+    def _learn(self, new_decisions: int) -> None:
+        lc = self.cfg.learner
+        if self.replay.num_decisions < lc.min_replay_decisions:
+            return
+        self.counters.update_debt += lc.replay_ratio * new_decisions / lc.batch_size
+        n = min(int(self.counters.update_debt), lc.max_updates_per_round)
+        self.counters.update_debt = min(self.counters.update_debt - n, 4.0 * lc.max_updates_per_round)
+        for _ in range(n):
+            self.last_losses = self.learner.update(self.sample_batch(lc.batch_size))
+            self.counters.learner_steps += 1
+            self.counters.samples_trained += lc.batch_size
+
+    def sample_batch(self, batch_size: int):
+        """One training batch of unrolls from the agent's replay. Hook: EfficientImitate replaces
+        this to mix in expert demonstrations (half of each batch)."""
+        t = self.cfg.targets
+        pos = self.replay.sample_positions(batch_size, self.sample_rng)
+        return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
+                                 t.posterior_lambda, t.posterior_visits)
+
+    def _wall(self) -> float:
+        return self._wall0 + time.perf_counter() - self._t0
+
+    def _log_train(self) -> None:
+        c = self.counters
+        recent = list(self.recent)
+        wall = self._wall()
+        row = {"env_steps": c.env_steps, "decisions": c.decisions, "episodes": c.episodes,
+               "learner_steps": c.learner_steps, "wall_s": wall,
+               "env_steps_per_s": (c.env_steps - self._steps0) / max(time.perf_counter() - self._t0, 1e-9),
+               "replay_decisions": self.replay.num_decisions,
+               "replay_ratio": c.samples_trained / max(c.decisions, 1),
+               "train_return": float(np.mean([e.episode_return for e in recent])) if recent else 0.0,
+               "train_success": float(np.mean([e.success for e in recent])) if recent else 0.0,
+               "train_completion": float(np.mean([e.route_completion for e in recent])) if recent else 0.0,
+               **self.schedule_values()}
+        for k, v in self.last_losses.items():
+            row["entropy" if k == "entropy" else f"loss_{k}"] = v
+        self.train_log.append(row)
+        self.tb.scalars("train", row, c.env_steps)
+
+    def evaluate(self) -> dict:
+        if self.eval_pool is None:
+            self.eval_pool = build.make_pool(self.cfg, min(self.cfg.eval.workers, self.cfg.eval.episodes))
+        summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False))
+        c = self.counters
+        row = {"env_steps": c.env_steps, "decisions": c.decisions, "learner_steps": c.learner_steps,
+               "wall_s": self._wall(), **summary, **self.schedule_values()}
+        self.evals.append(row)
+        self.eval_log.append(row)
+        self.tb.scalars("eval", row, c.env_steps)
+        self.tb.flush()
+        c.last_eval_steps = c.env_steps
+        plot_learning_curve(self.run_dir / "eval.csv", self.run_dir / "curve.png",
+                            f"{self.cfg.algo} on {self.cfg.scenario}")
+        if self.cfg.log.export_curve:
+            self._export_curve(Path(self.cfg.log.export_curve))
+        return row
+
+    def _export_curve(self, prefix: Path) -> None:
+        from emts.utils.io import atomic_path
+
+        for src, suffix in ((self.run_dir / "eval.csv", ".csv"), (self.run_dir / "curve.png", ".png")):
+            if src.is_file():
+                with atomic_path(prefix.with_name(prefix.name + suffix)) as tmp:
+                    tmp.write_bytes(src.read_bytes())
+                    tmp.chmod(0o644)  # mkstemp makes 0600 files; these are meant to be shared
+
+    def checkpoint(self) -> Path:
+        if not self.learner.parameters_finite():
+            raise TrainingDiverged("the network weights became non-finite; the run stopped and its last good "
+                                   "checkpoint is kept: lower --learner.lr and resume")
+        c = self.counters
+        c.wall_s = self._wall()
+        manifest = self.store.sync(self.replay)
+        state = {
+            "format": STATE_FORMAT, "config": to_dict(self.cfg), "counters": c.to_json(),
+            "schedules": self.schedule_values(), "evals": self.evals, "replay": manifest,
+            "rng": {"actor": self.actor.rng.bit_generator.state, "eval_actor": self.eval_actor.rng.bit_generator.state,
+                    "sample": self.sample_rng.bit_generator.state, "seeds": self.seed_rng.bit_generator.state},
+            "components": self.component_names(),
+        }
+        rng_tensors = {"actor": _gen_state(self.actor.gen), "eval_actor": _gen_state(self.eval_actor.gen),
+                       "learner": _gen_state(self.learner.gen), "torch_global": torch.get_rng_state()}
+        name = f"ckpt_{c.env_steps:012d}"
+        path = save_training_checkpoint(self.run_dir, name, self.net, self.learner.optimizer, rng_tensors, state,
+                                        keep=self.cfg.checkpoint.keep)
+        # replay chunks referenced by any kept checkpoint survive
+        live = {ch["file"] for st in kept_checkpoint_states(self.run_dir) for ch in st.get("replay", {}).get("chunks", [])}
+        for f in (self.run_dir / "replay").glob("chunk_*.npz"):
+            if f.name not in live:
+                f.unlink(missing_ok=True)
+        c.last_ckpt_steps = c.env_steps
+        self._ckpt_time = time.perf_counter()
+        return path
+
+    def component_names(self) -> dict:
+        from emts.training.components import component_name
+
+        return {"decoder": component_name(self.parts.decoder) if self.parts.decoder is not None else None,
+                "experts": component_name(self.parts.experts) if self.parts.experts is not None else None}
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        from tqdm import tqdm
+
+        from emts.utils.run_info import write_run_info
+
+        cfg, c = self.cfg, self.counters
+        _sigterm_as_interrupt()
+        c.sessions += 1
+        self._steps0 = c.env_steps
+        write_run_info(self.run_dir, cfg, cfg.seed, algo=cfg.algo, components=self.component_names(),
+                       session=c.sessions, resumed_from_env_steps=c.env_steps if c.sessions > 1 else None,
+                       replay_bytes_per_decision=self.replay.bytes_per_decision())
+        # drop log rows the previous session wrote after its last checkpoint
+        self.train_log.truncate_after(c.env_steps)
+        self.eval_log.truncate_after(c.env_steps if c.last_eval_steps >= 0 else -1)
+        self.tb = TensorBoard(self.run_dir / "tb" if cfg.log.tensorboard else None, purge_step=c.env_steps or None)
+        bar = tqdm(total=cfg.env_steps, initial=min(c.env_steps, cfg.env_steps), unit="step", dynamic_ncols=True,
+                   disable=not cfg.log.progress, desc=f"{cfg.algo} {cfg.scenario}", smoothing=0.05)
+        try:
+            if cfg.eval.at_start and c.last_eval_steps < 0:
+                self.evaluate()
+            if c.last_ckpt_steps < 0:
+                self.checkpoint()
+            self._bar_postfix(bar)
+            if c.env_steps < cfg.env_steps:
+                self.pool = build.make_pool(cfg, cfg.selfplay.workers)
+                seed_limit = build.train_seed_limit(cfg)
+                self.collector = Collector(self.pool, self.actor, self.spec, cfg.selfplay.groups,
+                                           lambda: int(self.seed_rng.integers(0, seed_limit)), self._on_trajectory,
+                                           cfg.targets.timeout_is_terminal)
+                self.collector.start(self.act_params())
+                next_log = c.decisions + cfg.log.every_decisions
+                while c.env_steps < cfg.env_steps:
+                    for g in range(len(self.collector.groups)):
+                        rs = self.collector.step_group(g, self.act_params())
+                        c.env_steps += rs.env_steps
+                        c.decisions += rs.decisions
+                        bar.update(rs.env_steps)
+                        self._learn(rs.decisions)
+                        if c.decisions >= next_log:
+                            self._log_train()
+                            self._bar_postfix(bar)
+                            next_log = c.decisions + cfg.log.every_decisions
+                        if c.env_steps - c.last_eval_steps >= cfg.eval.every_env_steps:
+                            self.evaluate()
+                            self.checkpoint()
+                            self._bar_postfix(bar)
+                        elif (c.env_steps - c.last_ckpt_steps >= cfg.checkpoint.every_env_steps
+                              or time.perf_counter() - self._ckpt_time >= 60.0 * cfg.checkpoint.every_minutes):
+                            self.checkpoint()
+                        if c.env_steps >= cfg.env_steps:
+                            break
+            if c.last_eval_steps != c.env_steps:
+                self.evaluate()
+            if c.last_ckpt_steps != c.env_steps:
+                self.checkpoint()
+            self._log_train()
+            self._bar_postfix(bar)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep what was learned, then stop
+            if self.counters.env_steps != self.counters.last_ckpt_steps:
+                sys.stderr.write("\nemts: interrupted; writing a checkpoint (resume with `emts train --resume "
+                                 f"{self.run_dir}`)\n")
+                self.checkpoint()
+            raise
+        finally:
+            bar.close()
+            self.close()
+        return TrainResult(self.run_dir, self.counters, self.evals)
+
+    def _bar_postfix(self, bar) -> None:
+        last = self.evals[-1] if self.evals else None
+        post = {"success": f"{last['success_rate']:.2f}" if last else "-",
+                "compl": f"{last['completion_rate']:.2f}" if last else "-"}
+        if self.recent:
+            post["train_ret"] = f"{np.mean([e.episode_return for e in self.recent]):.1f}"
+        bar.set_postfix(post, refresh=False)
+
+    def close(self) -> None:
+        if self.collector is not None:
+            self.collector.close()
+            self.collector = None
+        for pool in (self.pool, self.eval_pool):
+            if pool is not None:
+                try:
+                    pool.close()
+                except Exception:
+                    pass
+        self.pool = self.eval_pool = None
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None
+
+
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM (e.g. a job scheduler stopping the run) takes the Ctrl-C path: checkpoint, then exit."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        def handler(signum, frame):
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, handler)
+
+
+def _with_changes(cfg: TrainConfig, env_steps: int | None, log: dict | None) -> TrainConfig:
+    d = to_dict(cfg)
+    if env_steps is not None:
+        d["env_steps"] = int(env_steps)
+    d["log"] = {**d["log"], **(log or {})}
+    return from_dict(TrainConfig, d)
+
+
+def train(cfg: TrainConfig, out: str | Path) -> TrainResult:
+    return Trainer.create(cfg, out).run()
+
+
+def resume(run_dir: str | Path, env_steps: int | None = None, log: dict | None = None) -> TrainResult:
+    return Trainer.resume(run_dir, env_steps, log).run()

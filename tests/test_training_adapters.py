@@ -1,0 +1,165 @@
+"""Root prior / sampling composition, action adapters, the fast mixture sampler, the loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from emts.networks.muzero import MuZeroNet, NetworkConfig
+from emts.search import SearchSettings, masked_softmax
+from emts.training.adapters import (
+    DISCRETE_LEVELS,
+    RootParams,
+    make_adapter,
+    root_prior,
+    sample_mixture,
+)
+from emts.training.components import BoxGaussianExperts, RampControlDecoder
+from emts.training.toy import TOY_NETWORK
+
+# K = 3 children, N = 2 experts: densities at the children
+F = np.array([[0.5, 1.0, 2.0]])
+E = np.array([[[2.0, 0.1, 0.1], [0.2, 1.0, 0.1]]])
+
+
+def test_root_prior_composition_hand_computed():
+    gamma, alpha = 0.4, 0.3
+    p_adj = gamma * E.max(1) + (1 - gamma) * F  # [1.1, 1.0, 1.24]
+    beta = alpha * E.mean(1) + (1 - alpha) * F  # [0.68, 0.865, 1.43]
+    np.testing.assert_allclose(p_adj, [[1.1, 1.0, 1.24]])
+    np.testing.assert_allclose(beta, [[0.68, 0.865, 1.43]])
+    corrected = masked_softmax(root_prior(np.log(F), np.log(E), RootParams(alpha, gamma, "sampled_muzero")))
+    np.testing.assert_allclose(corrected, (p_adj / beta) / (p_adj / beta).sum(), rtol=1e-9)
+    raw = masked_softmax(root_prior(np.log(F), np.log(E), RootParams(alpha, gamma, "none")))
+    np.testing.assert_allclose(raw, p_adj / p_adj.sum(), rtol=1e-9)
+    # no experts in sampling or prior: Sampled MuZero's uniform prior over samples from f
+    uniform = masked_softmax(root_prior(np.log(F), np.log(E), RootParams(0.0, 0.0, "sampled_muzero")))
+    np.testing.assert_allclose(uniform, [[1 / 3] * 3])
+    # normalised terms: gamma mixes two distributions over the K children
+    norm = masked_softmax(root_prior(np.log(F), np.log(E), RootParams(alpha, gamma, "none", normalize_terms=True)))
+    mx = E.max(1)
+    np.testing.assert_allclose(norm, gamma * mx / mx.sum() + (1 - gamma) * F / F.sum(), rtol=1e-9)
+
+
+class FixedExperts(BoxGaussianExperts):
+    def __init__(self, latents):
+        super().__init__(std=(0.2, 0.3), latent_dim=3)
+        self._l = torch.tensor(latents, dtype=torch.float32)
+
+    def latents(self, obs, speed=None):
+        return self._l.expand(obs.shape[0], -1, -1).clone()
+
+
+def _emts(alpha=0.5, gamma=0.5):
+    experts = FixedExperts([[0.5, 0.0, 0.0], [-0.5, 0.5, 0.0]])
+    adapter = make_adapter("emts", RampControlDecoder(), experts)
+    torch.manual_seed(0)
+    net = MuZeroNet(adapter.network_config(NetworkConfig(**TOY_NETWORK)))
+    return adapter, net, experts, RootParams(alpha, gamma)
+
+
+def test_emts_root_children_sources_prior_and_expert_density():
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
+    obs = torch.zeros(64, 1, 8, 8, dtype=torch.uint8)
+    with torch.inference_mode():
+        out = net.initial_inference(obs)
+        kids = adapter.root_children(net, out, obs, torch.zeros(64), 20, torch.Generator().manual_seed(0), np.random.default_rng(0), params)
+        z = torch.from_numpy(kids.actions)
+        log_f = net.policy_log_prob(out.policy, z).double().numpy()
+        log_e = experts.log_density(z, experts.latents(obs)).double().numpy()
+    assert kids.actions.shape == (64, 20, 3) and np.abs(kids.actions).max() < 1
+    share = (kids.source >= 0).mean()
+    assert 0.4 < share < 0.6  # alpha = 0.5 of the children come from the experts
+    np.testing.assert_allclose(kids.prior_logits, root_prior(log_f, log_e, params), rtol=1e-6)
+    # p_ME with uniform weights m_n = 1/2
+    np.testing.assert_allclose(kids.log_p_me, np.logaddexp(log_e[:, 0], log_e[:, 1]) - math.log(2), rtol=1e-5)
+    np.testing.assert_allclose(kids.expert_latents[0], [[0.5, 0, 0], [-0.5, 0.5, 0]])
+    for alpha, want in ((0.0, False), (1.0, True)):
+        with torch.inference_mode():
+            k2 = adapter.root_children(net, out, obs, torch.zeros(64), 20, torch.Generator(), np.random.default_rng(1), params._replace(alpha=alpha))
+        assert ((k2.source >= 0).all() if want else (k2.source == -1).all())
+
+
+def test_box_gaussian_expert_density_is_normalised_and_matches_samples():
+    experts = FixedExperts([[0.9, -0.5, 0.0], [0.0, 0.0, 0.0]])
+    lat = experts.latents(torch.zeros(1, 1, 8, 8))
+    # integrate over a grid of the box: mass 1 for each expert (truncation handled)
+    g = torch.linspace(-1 + 1 / 60, 1 - 1 / 60, 60)
+    grid = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(1, -1, 3)
+    dens = experts.log_density(grid, lat).exp()  # [1, 2, G]
+    np.testing.assert_allclose(dens.sum(-1).numpy() * (2 / 60) ** 3, [[1.0, 1.0]], atol=0.02)
+    s = experts.sample(lat, 20000, torch.Generator().manual_seed(0))  # [1, 2, n, 3]
+    assert s.abs().max() < 1
+    np.testing.assert_allclose(s[0, 1].mean(0).numpy(), [0, 0, 0], atol=0.02)
+    assert s[0, 0, :, 0].mean() < 0.9  # truncation at +1 pulls the mean inside
+
+
+def test_fast_mixture_sampler_matches_the_network_sampler():
+    torch.manual_seed(1)
+    net = MuZeroNet(NetworkConfig(**TOY_NETWORK))
+    with torch.inference_mode():
+        policy = net.initial_inference(torch.randint(0, 255, (2, 1, 8, 8), dtype=torch.uint8)).policy
+        a = sample_mixture(policy, 3, 3, 40000, torch.Generator().manual_seed(0))
+        b, _ = net.sample_children(policy, 40000, torch.Generator().manual_seed(1))
+    np.testing.assert_allclose(a.mean(1).numpy(), b.mean(1).numpy(), atol=0.02)
+    np.testing.assert_allclose(a.std(1).numpy(), b.std(1).numpy(), atol=0.02)
+
+
+@pytest.mark.parametrize("algo, k", [("muzero", 49), ("smz-discrete", 20), ("smz-continuous", 20)])
+def test_baseline_adapters_expand_and_map_actions(algo, k):
+    adapter = make_adapter(algo)
+    net = MuZeroNet(adapter.network_config(NetworkConfig(**TOY_NETWORK)))
+    kk = adapter.num_children(20)
+    assert kk == k
+    with torch.inference_mode():
+        out = net.initial_inference(torch.zeros(4, 1, 8, 8, dtype=torch.uint8))
+        actions, logits, valid = adapter.expand(net, out.policy, kk, torch.Generator().manual_seed(0))
+    assert actions.shape == (4, k, adapter.action_width)
+    prior = masked_softmax(logits, valid)
+    np.testing.assert_allclose(prior.sum(-1), 1.0)
+    if algo == "smz-discrete":
+        # beta_hat: count / K on the first copy of each distinct action, duplicates invalid
+        ids = actions[0, :, 0].astype(int)
+        for a in np.unique(ids):
+            first = np.flatnonzero(ids == a)[0]
+            assert prior[0, first] == pytest.approx((ids == a).sum() / k)
+    if algo == "muzero":
+        np.testing.assert_array_equal(actions[0, :, 0], np.arange(49))
+    env = adapter.env_actions(actions[:, 0], np.zeros(4))
+    assert env.shape == (4, 2) and np.abs(env).max() <= 1
+    if algo != "smz-continuous":
+        np.testing.assert_allclose(adapter.env_actions(np.array([[0.0], [48.0], [10.0]]), np.zeros(3)),
+                                   [[-1, -1], [1, 1], [DISCRETE_LEVELS[1], DISCRETE_LEVELS[3]]])
+
+
+def test_actor_plans_decoded_skills_and_priors_reach_the_search():
+    from emts.training.actor import ActParams, Actor
+
+    adapter, net, experts, params = _emts(alpha=1.0, gamma=1.0)
+    actor = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
+    plan = actor.plan(np.zeros((3, 1, 8, 8), np.uint8), np.array([0.0, 5.0, 9.0]), ActParams(params, 0.0, False))
+    assert plan.env_actions.shape == (3, 10, 2)
+    assert plan.visits.sum(1).tolist() == [30, 30, 30]
+    np.testing.assert_allclose(plan.env_actions[:, :, 0], np.repeat(plan.action[:, :1], 10, 1), rtol=1e-6)
+    # with an untrained value (all Q equal) the visits follow the prior: the most visited child
+    # has the largest prior; gamma = 1: the prior is max_n pi_n / beta
+    z = torch.from_numpy(plan.children)
+    logits = root_prior(np.zeros((3, 8)), experts.log_density(z, experts.latents(torch.zeros(3, 1, 8, 8))).double().numpy(),
+                        params)
+    assert (np.argmax(plan.visits, 1) == np.argmax(logits, 1)).mean() >= 2 / 3
+
+
+def test_policy_loss_and_unroll_loss_hand_checks():
+    from emts.training.losses import policy_loss, scalar_loss
+
+    log_q = torch.log(torch.tensor([[0.5, 0.25, 0.25]]))
+    target = torch.tensor([[0.5, 0.5, 0.0]])
+    assert float(policy_loss(log_q, target, torch.ones(1))) == pytest.approx(-(0.5 * math.log(0.5) + 0.5 * math.log(0.25)))
+    # -inf log-density at a child with no target mass does not poison the loss
+    log_q = torch.tensor([[math.log(0.5), -math.inf, math.log(0.5)]])
+    assert math.isfinite(float(policy_loss(log_q, torch.tensor([[0.5, 0.0, 0.5]]), torch.ones(1))))
+    logits = torch.zeros(2, 41)
+    assert float(scalar_loss(logits, torch.zeros(2), torch.tensor([1.0, 0.0]))) == pytest.approx(math.log(41) / 2)

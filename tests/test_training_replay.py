@@ -1,0 +1,100 @@
+"""Replay: round trip through .npz, FIFO eviction, incremental checkpoint chunks, sizes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from emts.errors import UserError
+from emts.training.replay import ReplayBuffer, ReplaySpec, ReplayStore, Trajectory, load_trajectories
+
+SPEC = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3)
+
+
+def random_traj(rng, n, terminal=True, boot=0.0, spec=SPEC) -> Trajectory:
+    data = {}
+    for name, (shape, dtype) in spec.fields.items():
+        if dtype == np.uint8:
+            data[name] = rng.integers(0, 256, (n, *shape), dtype=np.uint8)
+        elif dtype == np.bool_:
+            data[name] = rng.random((n, *shape)) < 0.8
+        elif np.issubdtype(dtype, np.integer):
+            data[name] = rng.integers(0, 50, (n, *shape)).astype(dtype)
+        else:
+            data[name] = rng.normal(size=(n, *shape)).astype(dtype)
+    return Trajectory(data, terminal, boot)
+
+
+def same(a: list, b: list) -> None:
+    assert [i for i, _ in a] == [i for i, _ in b]
+    for (_, ta), (_, tb) in zip(a, b):
+        assert ta.terminal == tb.terminal and ta.bootstrap_value == pytest.approx(tb.bootstrap_value)
+        for name in SPEC.fields:
+            np.testing.assert_array_equal(ta.data[name], tb.data[name])
+            assert ta.data[name].dtype == tb.data[name].dtype
+
+
+def test_round_trip_save_load_same_arrays(tmp_path):
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(SPEC, 200)
+    for n, term in ((7, True), (12, False), (1, True)):
+        buf.add(random_traj(rng, n, term, 3.5))
+    buf.save(tmp_path / "replay.npz")
+    loaded = ReplayBuffer.load(tmp_path / "replay.npz", capacity=200)
+    same(buf.trajectories(), loaded.trajectories())
+    assert loaded.num_decisions == buf.num_decisions == 20
+    for name in list(SPEC.fields) + ["traj_end", "traj_terminal", "traj_bootstrap", "live"]:
+        np.testing.assert_array_equal(loaded.data[name][:20], buf.data[name][:20])
+    # the file holds no pickled objects: numpy refuses object arrays with allow_pickle=False anyway
+    with np.load(tmp_path / "replay.npz", allow_pickle=False) as z:
+        assert all(z[k].dtype != object for k in z.files)
+
+
+def test_fifo_eviction_keeps_whole_trajectories():
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(SPEC, 10)
+    for n in (4, 4, 4):  # the third wraps: the first is evicted
+        buf.add(random_traj(rng, n))
+    assert [tid for tid, _ in buf.trajectories()] == [1, 2]
+    assert buf.num_decisions == 8 and buf.data["live"].sum() == 8
+    buf.add(random_traj(rng, 3))  # written at 4-6, right after trajectory 2 (0-3): evicts trajectory 1 (4-7)
+    assert [tid for tid, _ in buf.trajectories()] == [2, 3]
+    assert buf.num_decisions == buf.data["live"].sum() == sum(t.length for _, t in buf.trajectories())
+    pos = buf.sample_positions(1000, rng)
+    assert buf.data["live"][pos].all()
+    with pytest.raises(UserError):
+        buf.add(random_traj(rng, 11))
+
+
+def test_store_writes_only_new_trajectories_and_restores_exactly(tmp_path):
+    rng = np.random.default_rng(2)
+    buf = ReplayBuffer(SPEC, 30)
+    store = ReplayStore(tmp_path)
+    for _ in range(3):
+        buf.add(random_traj(rng, 5))
+    m1 = store.sync(buf)
+    assert len(m1["chunks"]) == 1
+    for _ in range(4):  # 35 decisions through a 30-decision buffer: eviction
+        buf.add(random_traj(rng, 5))
+    m2 = store.sync(buf)
+    assert len(m2["chunks"]) == 2 and m2["chunks"][1]["first_id"] == 3  # only the new ones were written
+    restored = ReplayStore(tmp_path).restore(m2)
+    same(buf.trajectories(), restored.trajectories())
+    assert restored.next_id == buf.next_id
+    # a later sync of the restored store continues the chunk sequence
+    restored.add(random_traj(rng, 2))
+    store2 = ReplayStore(tmp_path)
+    store2.restore(m2)
+    m3 = store2.sync(restored)
+    assert m3["chunks"][-1]["first_id"] == 7
+
+
+def test_bytes_per_decision_and_corrupt_file(tmp_path):
+    buf = ReplayBuffer(SPEC, 4)
+    # obs 35280 + action 12 + reward 4 + value 4 + children 240 + visits 80 + valid 20 + steps 2
+    # + log_p_me 80 + expert latents 36 + index 14
+    assert buf.bytes_per_decision() == 35280 + 12 + 4 + 4 + 240 + 80 + 20 + 2 + 80 + 36 + 14
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(UserError, match="corrupt"):
+        load_trajectories(bad)

@@ -1,0 +1,302 @@
+"""End-to-end training: learning on the toy task, baselines, SIGKILL + resume, NaN stop,
+pickle-free checkpoints, a real MetaDrive smoke run, CLI errors and the planning bench."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emts.config import from_dict
+from emts.training.config import TrainConfig
+from emts.training.presets import merge, preset_for
+
+EMTS = [sys.executable, "-m", "emts.cli"]
+
+
+def toy_config(algo: str = "emts", **over) -> TrainConfig:
+    return from_dict(TrainConfig, merge(merge(preset_for(algo, "toy"), {"algo": algo, "scenario": "toy",
+                                                                        "log": {"progress": False}}), over))
+
+
+def run_cli(*args, timeout=300, **kw):
+    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def one_line_error(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip() and "ALSA" not in ln and not ln.startswith("emts: note")]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def test_emts_learns_the_toy_task(tmp_path):
+    """EMTS on the toy task: greedy success from < 0.6 (untrained, expert-guided) to >= 0.9 and
+    mean return >= 13 (the good policy earns 15) within 20 000 env steps (~20 s on 2 cores)."""
+    from emts.training.trainer import train
+
+    t0 = time.perf_counter()
+    res = train(toy_config(), tmp_path / "run")
+    first, last = res.evals[0], res.evals[-1]
+    assert first["env_steps"] == 0 and first["success_rate"] < 0.6
+    assert last["env_steps"] >= 20000
+    assert last["success_rate"] >= 0.9 and last["mean_return"] >= 13.0, res.evals
+    assert time.perf_counter() - t0 < 90
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
+    rows = (tmp_path / "run" / "eval.csv").read_text().splitlines()
+    assert rows[0].startswith("env_steps,") and len(rows) == len(res.evals) + 1
+
+
+@pytest.mark.parametrize("algo", ["muzero", "smz-discrete", "smz-continuous"])
+def test_baselines_train_on_the_toy_task(tmp_path, algo):
+    from emts.training.agent import load_trained_agent
+    from emts.training.toy import ToyLaneEnv
+    from emts.evaluation.evaluate import run_episode
+    from emts.training.trainer import train
+
+    cfg = toy_config(algo, env_steps=400, search={"num_simulations": 8}, eval={"episodes": 4, "every_env_steps": 400},
+                     selfplay={"workers": 4}, learner={"min_replay_decisions": 32})
+    res = train(cfg, tmp_path / "run")
+    assert res.counters.env_steps >= 400 and res.counters.learner_steps > 0 and len(res.evals) >= 2
+    agent = load_trained_agent(tmp_path / "run")
+    r = run_episode(ToyLaneEnv(), agent, 5)
+    assert r.decisions == r.steps  # per-step actions
+
+
+def _latest_state(run: Path) -> dict | None:
+    ptr = run / "checkpoints" / "latest.json"
+    if not ptr.is_file():
+        return None
+    name = json.loads(ptr.read_text())["name"]
+    return json.loads((run / "checkpoints" / name / "state.json").read_text())
+
+
+def test_resume_after_sigkill_keeps_counters_replay_and_schedules(tmp_path):
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([*EMTS, "train", "--scenario", "toy", "--out", str(run), "--env-steps", "40000",
+                          "--checkpoint.every_env_steps", "700", "--eval.every_env_steps", "100000",
+                          "--eval.episodes", "8", "--log.progress", "false"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            st = _latest_state(run)
+            if st is not None and st["counters"]["env_steps"] >= 2000 and st["counters"]["learner_steps"] > 0:
+                break
+            assert p.poll() is None, p.stderr.read().decode()
+            time.sleep(0.2)
+        else:
+            pytest.fail("no checkpoint after 2000 env steps")
+        time.sleep(0.3)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stderr.close()
+    assert p.returncode == -signal.SIGKILL
+    st = _latest_state(run)
+    c = st["counters"]
+
+    from emts.training.trainer import Trainer
+
+    tr = Trainer.resume(run)
+    try:
+        assert tr.counters.to_json() == c
+        assert tr.replay.num_trajectories > 0
+        assert tr.replay.next_id == st["replay"]["next_id"]
+        assert tr.replay.oldest_id == st["replay"]["oldest_id"]
+        assert tr.schedule_values() == pytest.approx(st["schedules"])
+        assert tr.actor.rng.bit_generator.state == st["rng"]["actor"]
+        assert tr.learner.steps == c["learner_steps"]
+        opt_steps = {int(s["step"]) for s in tr.learner.optimizer.state_dict()["state"].values()}
+        assert opt_steps == {c["learner_steps"]}
+    finally:
+        tr.close()
+
+    target = c["env_steps"] + 1500
+    r = run_cli("train", "--resume", str(run), "--env-steps", str(target), "--log.progress", "false")
+    assert r.returncode == 0, r.stderr
+    st2 = _latest_state(run)
+    c2 = st2["counters"]
+    assert c2["env_steps"] >= target and c2["sessions"] == c["sessions"] + 1
+    assert c2["learner_steps"] > c["learner_steps"] and c2["episodes"] > c["episodes"]
+    assert st2["replay"]["next_id"] > st["replay"]["next_id"]
+    steps = [float(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(set(steps)) and steps[0] == 0 and steps[-1] == c2["env_steps"]
+    train_steps = [float(line.split(",")[0]) for line in (run / "train.csv").read_text().splitlines()[1:]]
+    assert train_steps == sorted(train_steps)
+
+
+def test_nan_loss_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    import torch
+
+    import emts.training.learner as learner_mod
+    from emts.cli import main
+    from emts.training.agent import load_trained_agent
+
+    real = learner_mod.unroll_loss
+    calls = [0]
+
+    def poisoned(*a, **kw):
+        total, parts = real(*a, **kw)
+        calls[0] += 1
+        if calls[0] > 40:
+            total = total * float("nan")
+        return total, parts
+
+    monkeypatch.setattr(learner_mod, "unroll_loss", poisoned)
+    run = tmp_path / "run"
+    rc = main(["train", "--scenario", "toy", "--out", str(run), "--env-steps", "20000", "--checkpoint.every_env_steps",
+               "300", "--log.progress", "false"])
+    err = capsys.readouterr().err
+    assert rc == 4
+    line = one_line_error(err)
+    assert "became nan" in line and "learner step 41" in line and "last good checkpoint" in line
+    st = _latest_state(run)
+    assert 0 < st["counters"]["learner_steps"] <= 40
+    agent = load_trained_agent(run)  # loads: the weights are finite
+    assert all(bool(torch.isfinite(p).all()) for p in agent.actor.net.parameters())
+
+
+def test_checkpoints_load_without_unpickling(tmp_path, monkeypatch):
+    import pickle
+
+    import torch
+
+    from emts.training.agent import load_trained_agent
+    from emts.training.trainer import Trainer, train
+
+    train(toy_config(env_steps=600, eval={"episodes": 2}), tmp_path / "run")
+
+    def forbidden(*a, **k):
+        raise AssertionError("pickle used while loading a checkpoint")
+
+    for mod, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load")):
+        monkeypatch.setattr(mod, name, forbidden)
+    agent = load_trained_agent(tmp_path / "run")
+    assert agent.act(np.zeros((1, 8, 8), np.uint8), None).shape == (10, 2)
+    tr = Trainer.resume(tmp_path / "run")
+    assert tr.counters.env_steps >= 600
+    tr.close()
+
+
+def test_metadrive_highway_smoke_run(tmp_path):
+    """A real `emts train --algo emts --scenario highway` with a tiny budget, then `emts evaluate` of the run."""
+    run = tmp_path / "hw"
+    r = run_cli("train", "--algo", "emts", "--scenario", "highway", "--env-steps", "120", "--out", str(run),
+                "--selfplay.workers", "2", "--eval.episodes", "1", "--eval.workers", "1", "--env.time_limit", "60",
+                "--search.num_simulations", "20", "--learner.min_replay_decisions", "4", "--learner.batch_size", "8",
+                "--log.progress", "false", timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "trained" in r.stdout
+    for f in ("eval.csv", "train.csv", "curve.png", "run_info.json", "config.json", "checkpoints/latest.json"):
+        assert (run / f).is_file(), f
+    st = _latest_state(run)
+    assert st["counters"]["env_steps"] >= 120 and st["counters"]["learner_steps"] > 0
+    info = json.loads((run / "run_info.json").read_text())
+    assert info["config"]["scenario"] == "highway" and info["git_commit"]
+    r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--env.time_limit", "20",
+                "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 20
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["train", "--scenario", "mountain"], "invalid choice"),
+    (["train", "--scenario", "toy", "--learner.lr", "-1"], "learner.lr"),
+    (["train", "--scenario", "toy", "--search.normalization", "bogus"], "search.normalization"),
+    (["train", "--resume", "/no/such/run"], "not a directory"),
+    (["train", "--algo", "efficient-imitate", "--scenario", "toy"], "not implemented yet"),
+])
+def test_train_bad_input_is_one_line(args, needle, tmp_path, capsys):
+    from emts.cli import main
+
+    argv = [*args, "--out", str(tmp_path / "x")] if "--resume" not in args else list(args)
+    if needle == "invalid choice":  # argparse's own usage error
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert needle in capsys.readouterr().err
+        return
+    assert main(argv) != 0
+    assert needle in one_line_error(capsys.readouterr().err)
+
+
+def test_bench_plan_json():
+    r = run_cli("bench", "plan", "--batch", "2", "--simulations", "10", "--samples", "5", "--repeats", "3", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["batch"] == 2 and out["simulations"] == 10 and out["median_ms"] > 0
+    assert out["root_simulations_per_second"] == pytest.approx(20 / (out["median_ms"] / 1e3), rel=1e-6)
+
+
+def test_worker_death_cuts_the_episode_and_collection_goes_on(tmp_path):
+    from functools import partial
+
+    import torch
+
+    from emts.training import build
+    from emts.training.actor import ActParams, Actor, search_settings
+    from emts.training.replay import ReplayBuffer
+    from emts.training.selfplay import Collector, ProcessEnvPool
+    from emts.training.toy import CrashingToyEnv
+
+    cfg = toy_config(search={"num_simulations": 4, "num_samples": 4})
+    parts = build.build_parts(cfg)
+    torch.manual_seed(0)
+    actor = Actor(build.new_network(cfg, parts, 0), parts.adapter, search_settings(cfg, parts.adapter))
+    spec = build.replay_spec(cfg, parts, 4)
+    replay = ReplayBuffer(spec, 1000)
+    got = []
+    pool = ProcessEnvPool(partial(CrashingToyEnv, cfg.toy, 25, str(tmp_path / "crashed")), 2, timeout_s=60)
+    seeds = iter(range(1000))
+    try:
+        col = Collector(pool, actor, spec, 1, lambda: next(seeds), lambda t, s: (replay.add(t), got.append((t, s))))
+        params = ActParams(build.root_params(cfg, 0), 1.0, False)
+        col.start(params)
+        for _ in range(12):
+            col.step_group(0, params)
+    finally:
+        pool.close()
+    assert len(pool.failures) == 1 and pool.failures[0].reason == "died"
+    failed = [(t, s) for t, s in got if s.worker_failure]
+    assert len(failed) == 1
+    t, s = failed[0]
+    assert not t.terminal and 1 <= t.length <= 2  # decisions before the crash kept; the one in flight dropped
+    assert len(got) > 1  # the restarted worker went on collecting
+
+
+def test_sigterm_writes_a_checkpoint_before_stopping(tmp_path):
+    run = tmp_path / "run"
+    p = subprocess.Popen([*EMTS, "train", "--scenario", "toy", "--out", str(run), "--env-steps", "100000",
+                          "--checkpoint.every_env_steps", "100000", "--eval.every_env_steps", "100000",
+                          "--eval.episodes", "4", "--log.progress", "false"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            rows = (run / "train.csv").read_text().splitlines() if (run / "train.csv").is_file() else []
+            if len(rows) >= 3:
+                break
+            assert p.poll() is None, p.stderr.read().decode()
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
+        p.wait(60)
+        err = p.stderr.read().decode()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stderr.close()
+    assert p.returncode == 130, err
+    assert "writing a checkpoint" in err
+    assert _latest_state(run)["counters"]["env_steps"] > 0  # beyond the step-0 checkpoint

@@ -1,0 +1,139 @@
+"""Targets with known answers: n-step values (episode ends), posterior policy target, unroll masks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from emts.training.replay import ReplayBuffer, ReplaySpec, Trajectory
+from emts.training.targets import make_unroll_batch, nstep_value_targets, policy_targets
+
+K = 3
+
+
+def _spec(experts: bool = True) -> ReplaySpec:
+    return ReplaySpec(obs_shape=(1, 2, 2), action_width=1, num_children=K, num_experts=2 if experts else 0,
+                      latent_dim=1 if experts else 0)
+
+
+def _traj(rewards, values, terminal=True, bootstrap=0.0, visits=None, log_p_me=None, spec=None) -> Trajectory:
+    spec = spec or _spec()
+    n = len(rewards)
+    data = {name: np.zeros((n, *shape), dtype) for name, (shape, dtype) in spec.fields.items()}
+    data["reward"][:] = rewards
+    data["root_value"][:] = values
+    data["action"][:, 0] = np.arange(n)
+    data["obs"][:] = np.arange(n, dtype=np.uint8)[:, None, None, None]
+    data["valid"][:] = True
+    data["visits"][:] = visits if visits is not None else [1, 0, 0]
+    data["steps"][:] = 10
+    if "log_p_me" in data:
+        data["log_p_me"][:] = log_p_me if log_p_me is not None else 0.0
+    return Trajectory(data, terminal, bootstrap)
+
+
+def test_nstep_values_hand_computed_with_episode_ends():
+    r, v = [1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0]
+    # discount 0.5, n = 2: z_p = r_p + 0.5 r_{p+1} + 0.25 v_{p+2}; at the end the tail is 0 (terminal)
+    terminal = nstep_value_targets(r, v, True, 0.0, 0.5, 2)
+    np.testing.assert_allclose(terminal, [1 + 1 + 7.5, 2 + 1.5 + 10.0, 3 + 2.0, 4.0])
+    # a cut (non-terminal) episode bootstraps from the value after its last decision (8)
+    cut = nstep_value_targets(r, v, False, 8.0, 0.5, 2)
+    np.testing.assert_allclose(cut, [9.5, 13.5, 3 + 2.0 + 0.25 * 8, 4.0 + 0.5 * 8])
+    # n = 1 is the one-step TD target
+    np.testing.assert_allclose(nstep_value_targets(r, v, True, 0.0, 0.5, 1), [1 + 10, 2 + 15, 3 + 20, 4.0])
+
+
+@pytest.mark.parametrize("terminal, boot", [(True, 0.0), (False, 8.0)])
+def test_batched_targets_equal_reference_and_mask_past_the_end(terminal, boot):
+    buf = ReplayBuffer(_spec(), 64)
+    buf.add(_traj([5.0, 5.0], [1.0, 1.0]))  # another trajectory in front, so indices are offset
+    buf.add(_traj([1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0], terminal, boot))
+    ref = nstep_value_targets([1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0], terminal, boot, 0.5, 2)
+    b = make_unroll_batch(buf, np.array([2, 4, 5]), unroll=2, discount=0.5, td_steps=2)
+    # start p=0 (flat 2): all inside
+    np.testing.assert_allclose(b.values[0], ref[0:3], rtol=1e-6)
+    np.testing.assert_array_equal(b.value_mask[0], [1, 1, 1])
+    np.testing.assert_allclose(b.rewards[0], [1.0, 2.0])
+    np.testing.assert_array_equal(b.actions[0, :, 0], [0, 1])
+    # start p=2 (flat 4): step 2 is past the end
+    np.testing.assert_allclose(b.values[1, :2], ref[2:4], rtol=1e-6)
+    assert b.values[1, 2] == 0.0 and b.value_mask[1, 2] == float(terminal)
+    np.testing.assert_array_equal(b.policy_mask[1], [1, 1, 0])
+    # start p=3 (flat 5): steps 1, 2 past the end; reward of step 1 is 0 (absorbing) if terminal, else untrained
+    np.testing.assert_allclose(b.rewards[2], [4.0, 0.0])
+    np.testing.assert_array_equal(b.reward_mask[2], [1.0, float(terminal)])
+    np.testing.assert_array_equal(b.value_mask[2], [1.0, float(terminal), float(terminal)])
+    np.testing.assert_array_equal(b.actions[2, :, 0], [3, 3])  # the last real action repeated
+    assert b.obs[0, 0, 0, 0] == 0 and b.obs[2, 0, 0, 0] == 3
+
+
+def test_posterior_target_hand_computed_through_the_unroll_path():
+    visits = [3, 1, 0]
+    p_me = [0.2, 0.5, 0.3]
+    lam = 0.5
+    # pi ∝ p_ME^(1/lambda) * exp(N): [0.04 e^3, 0.25 e, 0.09]
+    raw = [0.04 * math.e ** 3, 0.25 * math.e, 0.09]
+    expected_exp = np.array(raw) / sum(raw)
+    # with MuZero's w = N / sum N: [0.04 * 0.75, 0.25 * 0.25, 0]
+    lin = np.array([0.03, 0.0625, 0.0])
+    expected_lin = lin / lin.sum()
+    buf = ReplayBuffer(_spec(), 16)
+    buf.add(_traj([1.0, 1.0], [0.0, 0.0], visits=visits, log_p_me=np.log(p_me)))
+    for weight, expected in (("exp", expected_exp), ("linear", expected_lin)):
+        b = make_unroll_batch(buf, np.array([0]), 1, 0.9, 2, policy_kind="posterior", lam=lam, visit_weight=weight)
+        np.testing.assert_allclose(b.policy[0, 0], expected, rtol=1e-5)
+        np.testing.assert_allclose(b.policy[0].sum(-1), [1.0, 1.0], rtol=1e-6)
+    # exp(N / sum N): [0.04 e^0.75, 0.25 e^0.25, 0.09 e^0]
+    raw = np.array([0.04 * math.exp(0.75), 0.25 * math.exp(0.25), 0.09])
+    b = make_unroll_batch(buf, np.array([0]), 1, 0.9, 2, policy_kind="posterior", lam=lam, visit_weight="exp_normalized")
+    np.testing.assert_allclose(b.policy[0, 0], raw / raw.sum(), rtol=1e-5)
+    # MuZero's visit target ignores the experts
+    b = make_unroll_batch(buf, np.array([0]), 1, 0.9, 2, policy_kind="visits")
+    np.testing.assert_allclose(b.policy[0, 0], [0.75, 0.25, 0.0])
+
+
+def test_policy_targets_respect_invalid_children_and_no_experts():
+    visits = np.array([[2, 2, 0]])
+    valid = np.array([[True, False, True]])
+    out = policy_targets(visits, valid, None, "posterior", 1.0, "exp")  # no experts -> visits
+    np.testing.assert_allclose(out, [[1.0, 0.0, 0.0]])
+    out = policy_targets(visits, valid, np.zeros((1, 3)), "posterior", 1.0, "exp")
+    np.testing.assert_allclose(out, [[math.e ** 2 / (math.e ** 2 + 1), 0.0, 1 / (math.e ** 2 + 1)]], rtol=1e-6)
+
+
+def test_shipped_training_configs_load():
+    from pathlib import Path
+
+    from emts.config import from_dict, read_yaml
+    from emts.training.config import TrainConfig
+    from emts.training.demo import DEMO_CONFIG, demo_config
+
+    root = Path(__file__).parents[1] / "configs"
+    for name in ("demo", "toy", "emts_highway", "muzero", "smz-discrete", "smz-continuous"):
+        cfg = from_dict(TrainConfig, read_yaml(root / f"{name}.yaml"))
+        assert cfg.algo in ("emts", "muzero", "smz-discrete", "smz-continuous")
+    assert read_yaml(root / "demo.yaml") == DEMO_CONFIG  # the embedded default is the shipped file
+    assert demo_config().scenario == "highway"
+
+
+def test_preset_merge_never_aliases_the_presets():
+    from emts.training.presets import TOY_PRESET, merge, preset_for
+
+    d = preset_for("emts", "toy")
+    d["search"]["num_simulations"] = 999
+    assert TOY_PRESET["search"]["num_simulations"] == 16
+    m = merge({"a": {"b": 1}}, {"a": {"c": 2}, "d": [1]})
+    assert m == {"a": {"b": 1, "c": 2}, "d": [1]}
+
+
+def test_toy_yaml_mirrors_the_toy_preset():
+    from pathlib import Path
+
+    from emts.config import read_yaml
+    from emts.training.presets import TOY_PRESET
+
+    data = read_yaml(Path(__file__).parents[1] / "configs" / "toy.yaml")
+    assert {k: v for k, v in data.items() if k != "scenario"} == TOY_PRESET
