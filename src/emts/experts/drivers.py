@@ -75,7 +75,29 @@ class MetaDrivePolicyDriver:
         return from_metadrive_action(self.policy.act())
 
 
-BUILTIN_DRIVERS = ("idm", "ppo-expert", "random", "constant")
+#: The N=3 demonstrators of EMTS (docs/experts.md): class-attribute overrides of
+#: :class:`emts.experts.policies.StyledIDMPolicy` (IDM in SI units, cut-in and conflict aware).
+EXPERT_STYLES: dict[str, dict] = {
+    # conservative car-follower: moderate target speed, long headway, gentle accelerations,
+    # rare lane changes (only for a large gain, into big gaps), early yielding, slow cornering
+    "expert-normal": dict(NORMAL_SPEED=40, TIME_HEADWAY=1.8, MIN_GAP=4.0, IDM_ACCEL=1.5, IDM_DECEL=2.5,
+                          LANE_CHANGE_FREQ=100, LANE_CHANGE_SPEED_INCREASE=10, SAFE_LANE_CHANGE_DISTANCE=20,
+                          SAFE_BACK_DISTANCE=20, GAP_GAIN=0.0, LATERAL_ACCEL=2.5, CONFLICT_HORIZON=2.5),
+    # assertive overtaker: high target speed, short headway, hard accelerations, early and
+    # frequent lane changes into small gaps, late yielding, fast cornering
+    "expert-aggressive": dict(NORMAL_SPEED=70, TIME_HEADWAY=0.5, MIN_GAP=2.0, IDM_ACCEL=3.0, IDM_DECEL=4.0,
+                              LANE_CHANGE_FREQ=5, LANE_CHANGE_SPEED_INCREASE=2, SAFE_LANE_CHANGE_DISTANCE=6,
+                              SAFE_BACK_DISTANCE=5, GAP_GAIN=1.5, LATERAL_ACCEL=5.0, CONFLICT_HORIZON=1.5),
+    # fast lane keeper: brisk target speed and medium headway, but never changes lanes
+    # voluntarily (mandatory merges only): tailgates the traffic it cannot pass
+    "expert-cruise": dict(NORMAL_SPEED=55, TIME_HEADWAY=1.0, MIN_GAP=3.0, IDM_ACCEL=2.5, IDM_DECEL=3.5,
+                          LANE_CHANGE_FREQ=10 ** 9, LANE_CHANGE_SPEED_INCREASE=1000, SAFE_LANE_CHANGE_DISTANCE=15,
+                          SAFE_BACK_DISTANCE=15, GAP_GAIN=0.0, LATERAL_ACCEL=4.0, CONFLICT_HORIZON=2.0),
+}
+#: The three demonstrators of the shipped encoders; ``expert-ppo`` (MetaDrive's PPO expert,
+#: deterministic) is available as a driver too, but crashes in most roundabout episodes.
+EXPERTS = ("expert-normal", "expert-aggressive", "expert-cruise")
+BUILTIN_DRIVERS = ("idm", "ppo-expert", "random", "constant") + EXPERTS + ("expert-ppo",)
 
 
 def make_driver(name: str) -> Driver:
@@ -91,4 +113,12 @@ def make_driver(name: str) -> Driver:
         from metadrive.policy.expert_policy import ExpertPolicy
 
         return MetaDrivePolicyDriver("ppo-expert", ExpertPolicy)
+    if name in EXPERT_STYLES:
+        from emts.experts.policies import StyledIDMPolicy
+
+        return MetaDrivePolicyDriver(name, StyledIDMPolicy, **EXPERT_STYLES[name])
+    if name == "expert-ppo":
+        from emts.experts.policies import DeterministicExpertPolicy
+
+        return MetaDrivePolicyDriver(name, DeterministicExpertPolicy)
     raise UserError(f"unknown policy {name!r}; choose a built-in driver ({', '.join(BUILTIN_DRIVERS)}) or a checkpoint path")

@@ -7,14 +7,15 @@ and safe enough to demonstrate with:
 * **cut-in awareness.** MetaDrive's IDM brakes only for vehicles assigned to its own lane,
   so a traffic car changing into the ego's lane is invisible until the collision (the most
   common crash measured with short headways). Here any vehicle whose centre is within
-  ``CUT_IN_LATERAL`` m of the ego's lane centre (or of the lane it is steering to) and ahead
-  within ``MAX_LONG_DIST`` also counts as the front vehicle.
+  ``CUT_IN_LATERAL`` m of the ego's lane centre (or of the lane it is steering to), or will be
+  within ``CUT_IN_LOOKAHEAD`` s at its lateral speed, and ahead within ``MAX_LONG_DIST`` (or
+  beside the ego, up to ``CUT_IN_ALONGSIDE`` m behind) also counts as the front vehicle.
 * **overtaking trigger.** MetaDrive's IDM considers a lane change only while its own speed
   and the front car's speed both differ from ``NORMAL_SPEED`` by more than 3 km/h, and
   compares lanes by the speed of their front cars only. Here a lane change is considered
   whenever the car ahead (within ``OVERTAKE_DIST``) is slower than the target speed by more
   than ``LANE_CHANGE_SPEED_INCREASE``; a neighbouring lane wins when its expected speed (its
-  front car's speed plus ``GAP_GAIN`` km/h per metre of free gap beyond ``DISTANCE_WANTED``, or
+  front car's speed plus ``GAP_GAIN`` km/h per metre of free gap beyond 10 m, or
   ``MAX_SPEED`` if it is free within ``OVERTAKE_DIST``) exceeds the
   current lane's by that margin and it has ``SAFE_LANE_CHANGE_DISTANCE`` m free ahead and
   ``SAFE_BACK_DISTANCE`` m free behind. ``LANE_CHANGE_FREQ`` steps must pass between changes.
@@ -35,12 +36,25 @@ from metadrive.policy.idm_policy import FrontBackObjects, IDMPolicy
 
 class StyledIDMPolicy(IDMPolicy):
     CUT_IN_LATERAL = 2.6  # m, object centre to lane centre
+    CUT_IN_LOOKAHEAD = 1.0  # s, a car drifting towards the ego's lane counts when it would be inside by then
+    CUT_IN_ALONGSIDE = 3.0  # m, ... even when it is up to this far behind the ego's centre (beside it)
     OVERTAKE_DIST = 40.0  # m
     SAFE_BACK_DISTANCE = 12.0  # m
     MAX_LONG_DIST = 40.0
+    LATERAL_ACCEL = 2.5  # m/s^2 allowed in curves (target speed <= sqrt(LATERAL_ACCEL * radius))
+    CONFLICT_HORIZON = 2.0  # s; 0 turns the conflict check off
+    CONFLICT_LATERAL = 2.3  # m, centre offset across the ego's path that counts as a conflict
+    CONFLICT_LONGITUDINAL = 5.0  # m, ... and along it
+    IDM_ACCEL = 2.0  # m/s^2, IDM maximum acceleration
+    IDM_DECEL = 3.0  # m/s^2, IDM comfortable deceleration
+    TIME_HEADWAY = 1.5  # s
+    MIN_GAP = 2.5  # m, bumper to bumper at standstill
+    THROTTLE_ACCEL = 3.0  # m/s^2 given by full throttle (about MetaDrive's default car at low speed)
+    BRAKE_DECEL = 5.0  # m/s^2 given by full brake
     GAP_GAIN = 0.0  # km/h of lane speed per metre of free gap ahead (0: compare front cars' speeds only)
 
     def act(self, *args, **kwargs):
+        self.target_speed = self.NORMAL_SPEED  # lane_change_policy may lower it (creep), curves cap it below
         success = self.move_to_next_road()
         all_objects = self.control_object.lidar.get_surrounding_objects(self.control_object)
         try:
@@ -53,17 +67,122 @@ class StyledIDMPolicy(IDMPolicy):
                 steering_target_lane = self.routing_target_lane
         except Exception:
             acc_front_obj, acc_front_dist, steering_target_lane = None, 5, self.routing_target_lane
+        ego = self.control_object
+        front_v = None
+        self.limit = "front" if acc_front_obj is not None else "free"  # what limits the speed (for diagnostics)
+        if acc_front_obj is not None:
+            front_v = float(np.dot(np.asarray(acc_front_obj.velocity), np.asarray(ego.heading)))
         try:
             obj, dist = self._cut_in(all_objects, steering_target_lane)
             if obj is not None and (acc_front_obj is None or dist < acc_front_dist):
                 acc_front_obj, acc_front_dist = obj, dist
+                front_v = float(np.dot(np.asarray(obj.velocity), np.asarray(ego.heading)))
+                self.limit = "cut-in"
         except Exception:
             pass
+        try:
+            dist = self._conflict(all_objects, steering_target_lane)
+            if dist is not None and (acc_front_obj is None or dist < acc_front_dist):
+                acc_front_obj, acc_front_dist, front_v = True, dist, 0.0  # a conflict point: brake for it
+                self.limit = "conflict"
+        except Exception:
+            pass
+        try:
+            curve_kmh = self._curve_speed(steering_target_lane)
+        except Exception:
+            curve_kmh = self.MAX_SPEED
+        if curve_kmh < self.target_speed:
+            self.target_speed = curve_kmh
+            self.limit += "+curve"
         steering = self.steering_control(steering_target_lane)
-        acc = self.acceleration(acc_front_obj, acc_front_dist)
+        acc = self._idm(acc_front_dist if acc_front_obj is not None else None, front_v)
         action = [steering, acc]
         self.action_info["action"] = action
         return action
+
+    def _idm(self, front_dist, front_v) -> float:
+        """IDM in SI units, mapped to throttle/brake in [-1, 1].
+
+        MetaDrive's IDM mixes km/h into its desired gap (``v_kmh * TIME_WANTED`` metres and an
+        approach term in km/h^2), which makes it brake for slow cars 50+ m ahead; styles are
+        easier to tune in SI: ``a = A (1 - (v/v0)^4 - (s*/s)^2)``,
+        ``s* = MIN_GAP + v T + v (v - v_f) / (2 sqrt(A B))``, ``s`` the bumper-to-bumper gap
+        (centre distance minus one car length).
+        """
+        ego = self.control_object
+        v = max(float(ego.speed), 0.0)
+        v0 = max(float(self.target_speed), 1.0) / 3.6
+        a_max, b = self.IDM_ACCEL, self.IDM_DECEL
+        acc = a_max * (1.0 - (v / v0) ** 4)
+        if front_dist is not None and not self.disable_idm_deceleration:
+            vf = v if front_v is None else front_v
+            gap = max(float(front_dist) - 4.5, 0.1)
+            s_star = self.MIN_GAP + max(0.0, v * self.TIME_HEADWAY + v * (v - vf) / (2.0 * np.sqrt(a_max * b)))
+            acc -= a_max * (s_star / gap) ** 2
+        return float(acc / self.THROTTLE_ACCEL if acc >= 0 else acc / self.BRAKE_DECEL)
+
+    def _lanes_ahead(self, lane):
+        """The lane and its successor on the route (the next road's lane it connects to)."""
+        out = [lane]
+        nxt = self.control_object.navigation.next_ref_lanes
+        if nxt:
+            succ = [ln for ln in nxt if lane.is_previous_lane_of(ln)]
+            out.append(succ[0] if succ else nxt[min(lane.index[-1], len(nxt) - 1)])
+        return out
+
+    def _curve_speed(self, lane) -> float:
+        """Speed (km/h) that lets the ego brake (at IDM_DECEL) to sqrt(LATERAL_ACCEL * R) before each curve ahead."""
+        ego = self.control_object
+        long, _ = lane.local_coordinates(ego.position)
+        limit = float(self.MAX_SPEED) / 3.6
+        dist = 0.0
+        for i, ln in enumerate(self._lanes_ahead(lane)):
+            radius = getattr(ln, "radius", None)
+            if radius:
+                v_c = np.sqrt(self.LATERAL_ACCEL * max(float(radius), 1.0))
+                limit = min(limit, np.sqrt(v_c ** 2 + 2.0 * self.IDM_DECEL * max(dist, 0.0)))
+            dist += ln.length - (long if i == 0 else 0.0)
+        return float(limit * 3.6)
+
+    def _conflict(self, objs, lane):
+        """Distance (m, along the ego's path) to the first predicted conflict with another vehicle.
+
+        The ego moves along its lane (and the next one) at max(speed, 3 m/s); other vehicles at
+        constant velocity. A conflict is a predicted centre offset within CONFLICT_LATERAL across and
+        CONFLICT_LONGITUDINAL along the ego's path, within
+        CONFLICT_HORIZON s; vehicles behind the ego in its own lane are ignored (they must yield).
+        """
+        if self.CONFLICT_HORIZON <= 0:
+            return None
+        ego = self.control_object
+        pos = np.asarray(ego.position)
+        hd = np.asarray(ego.heading)
+        others = []
+        for o in objs:
+            if getattr(o, "lane", None) is None:
+                continue
+            rel = np.asarray(o.position) - pos
+            if np.hypot(*rel) > 40.0 or (float(rel @ hd) < -1.0 and o.lane is ego.lane):
+                continue
+            others.append((np.asarray(o.position), np.asarray(o.velocity)))
+        if not others:
+            return None
+        lanes = self._lanes_ahead(lane)
+        long0, _ = lanes[0].local_coordinates(pos)
+        v = max(float(ego.speed), 3.0)
+        for t in np.arange(0.25, self.CONFLICT_HORIZON + 1e-9, 0.25):
+            s = long0 + v * t
+            ln = lanes[0]
+            if s > ln.length and len(lanes) > 1:
+                s, ln = s - ln.length, lanes[1]
+            pe = np.asarray(ln.position(s, 0.0))
+            h = ln.heading_theta_at(s)
+            fwd, lat = np.array([np.cos(h), np.sin(h)]), np.array([-np.sin(h), np.cos(h)])
+            for po, vo in others:
+                d = po + vo * t - pe
+                if abs(float(d @ lat)) < self.CONFLICT_LATERAL and abs(float(d @ fwd)) < self.CONFLICT_LONGITUDINAL:
+                    return float(v * t)
+        return None
 
     def _cut_in(self, objs, target_lane):
         """Nearest vehicle ahead whose centre is within CUT_IN_LATERAL of the ego's lanes."""
@@ -77,19 +196,27 @@ class StyledIDMPolicy(IDMPolicy):
             p = np.asarray(o.position)
             if np.hypot(*(p - pos)) > self.MAX_LONG_DIST:
                 continue
+            vel = np.asarray(o.velocity)
             for ln in lanes:
                 e_long, _ = ln.local_coordinates(pos)
                 o_long, o_lat = ln.local_coordinates(p)
                 d = o_long - e_long
-                if 0.0 < d < self.MAX_LONG_DIST and abs(o_lat) < self.CUT_IN_LATERAL and (best_d is None or d < best_d):
-                    best, best_d = o, d
+                h = ln.heading_theta_at(o_long)
+                v_lat = float(vel[0] * -np.sin(h) + vel[1] * np.cos(h))
+                lat_soon = o_lat + v_lat * self.CUT_IN_LOOKAHEAD  # where it will be if it keeps drifting
+                drifting_in = abs(o_lat) < 3.2 and abs(lat_soon) < abs(o_lat) - 0.3  # off its lane centre, moving in
+                inside = abs(o_lat) < self.CUT_IN_LATERAL or (drifting_in and abs(lat_soon) < self.CUT_IN_LATERAL)
+                if -self.CUT_IN_ALONGSIDE < d < self.MAX_LONG_DIST and inside:
+                    d = max(d, 0.5 * (ego.LENGTH + getattr(o, "LENGTH", 4.5)) + 0.1)
+                    if best_d is None or d < best_d:
+                        best, best_d = o, d
         return best, best_d
 
     def _lane_speed(self, front_obj, front_dist) -> float:
         """Speed (km/h) a lane offers: its front car's speed plus GAP_GAIN km/h per metre of free gap."""
         if front_obj is None or front_dist is None or front_dist >= self.OVERTAKE_DIST:
             return float(self.MAX_SPEED)
-        return float(min(self.MAX_SPEED, front_obj.speed_km_h + self.GAP_GAIN * max(0.0, front_dist - self.DISTANCE_WANTED)))
+        return float(min(self.MAX_SPEED, front_obj.speed_km_h + self.GAP_GAIN * max(0.0, front_dist - 10.0)))
 
     def lane_change_policy(self, all_objects):
         nav = self.control_object.navigation

@@ -157,6 +157,21 @@ class ToyConfig:
 
 
 @dataclass(frozen=True)
+class ImitationConfig:
+    """EfficientImitate (``--algo efficient-imitate``): expert demonstrations and its extra losses."""
+
+    data: tuple[str, ...] = param(None, "expert dataset dirs of `emts experts collect` (e.g. runs/experts/data/EXPERT/"
+                                  "SCENARIO); empty = all under runs/experts/data/*/<scenario>/; the toy task "
+                                  "generates its own", default_factory=tuple)
+    expert_fraction: float = param(0.5, "fraction of each batch drawn from the demonstrations", low=0.0, high=1.0)
+    bc_weight: float = param(0.1, "behaviour-cloning loss weight (bc head, expert half)", low=0.0)
+    gp_weight: float = param(10.0, "discriminator gradient penalty weight (expert inputs)", low=0.0)
+    disc_weight: float = param(1.0, "discriminator BCE loss weight", low=0.0)
+    bc_children: float = param(0.5, "fraction of the K children sampled from the bc head", low=0.0, high=1.0)
+    toy_episodes: int = param(24, "demonstration episodes generated in memory on the toy task", low=1, high=10000)
+
+
+@dataclass(frozen=True)
 class LogConfig:
     tensorboard: bool = param(True, "write TensorBoard events to OUT/tb")
     progress: bool = param(True, "tqdm progress bar on stderr")
@@ -186,6 +201,7 @@ class TrainConfig:
     eval: EvalConfig = section(EvalConfig, "periodic evaluation")
     checkpoint: CheckpointConfig = section(CheckpointConfig, "checkpoints")
     log: LogConfig = section(LogConfig, "logging")
+    imitation: ImitationConfig = section(ImitationConfig, "expert demonstrations (EfficientImitate)")
 
     def validate(self) -> None:
         if self.network.frame_stack != 1:
