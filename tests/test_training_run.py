@@ -216,7 +216,8 @@ def test_metadrive_highway_smoke_run(tmp_path):
     (["train", "--scenario", "toy", "--learner.lr", "-1"], "learner.lr"),
     (["train", "--scenario", "toy", "--search.normalization", "bogus"], "search.normalization"),
     (["train", "--resume", "/no/such/run"], "not a directory"),
-    (["train", "--algo", "efficient-imitate", "--scenario", "toy"], "not implemented yet"),
+    (["train", "--algo", "efficient-imitate", "--scenario", "highway", "--imitation.data", "[/no/such/dir]"],
+     "emts experts collect"),
 ])
 def test_train_bad_input_is_one_line(args, needle, tmp_path, capsys):
     from emts.cli import main

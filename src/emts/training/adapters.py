@@ -260,7 +260,7 @@ def _zeros(b: int, k: int) -> np.ndarray:
     return z
 
 
-def make_adapter(algo: str, decoder=None, experts=None) -> ActionAdapter:
+def make_adapter(algo: str, decoder=None, experts=None, bc_fraction: float = 0.5) -> ActionAdapter:
     from emts.errors import UserError
 
     if algo == "emts":
@@ -272,6 +272,7 @@ def make_adapter(algo: str, decoder=None, experts=None) -> ActionAdapter:
     if algo == "muzero":
         return FullExpansionAdapter()
     if algo == "efficient-imitate":
-        raise UserError("--algo efficient-imitate is not implemented yet (hooks: adapters.ActionAdapter.expand, "
-                        "losses.LossTerm, replay batch mixing); use emts, muzero, smz-discrete or smz-continuous")
+        from emts.training.efficient_imitate import EfficientImitateAdapter
+
+        return EfficientImitateAdapter(bc_fraction)
     raise UserError(f"unknown algo {algo!r}")

@@ -43,7 +43,7 @@ def build_parts(cfg: TrainConfig) -> Parts:
         if int(experts.latent_dim) != int(decoder.latent_dim):
             raise UserError(f"the experts give {experts.latent_dim}-d latents but the skill decoder takes "
                             f"{decoder.latent_dim}-d ones: train them against the same decoder")
-    adapter = make_adapter(cfg.algo, decoder, experts)
+    adapter = make_adapter(cfg.algo, decoder, experts, cfg.imitation.bc_children)
     return Parts(adapter, decoder, experts, network_config(cfg, adapter))
 
 

@@ -8,7 +8,7 @@ import sys
 from emts.errors import UserError
 
 _SECTIONS = ("env", "toy", "network", "search", "experts", "skills", "temperature", "targets", "learner", "replay",
-             "selfplay", "eval", "checkpoint", "log")
+             "selfplay", "eval", "checkpoint", "log", "imitation")
 
 
 def _add_section_flags(p: argparse.ArgumentParser) -> None:

@@ -91,7 +91,13 @@ class Trainer:
         self.adapter = self.parts.adapter
         self.settings = search_settings(cfg, self.adapter)
         self.net = build.new_network(cfg, self.parts, cfg.seed)
+        self.imitation = None
+        if cfg.algo == "efficient-imitate":  # expert demonstrations, batch mixing, discriminator + bc losses
+            from emts.training.efficient_imitate import Imitation
+
+            self.imitation = Imitation(cfg, self.net, self.adapter)
         self.learner = Learner(self.net, self.adapter, cfg.learner, cfg.experts.aux_loss_weight if cfg.algo == "emts" else 0.0,
+                               extra_terms=self.imitation.loss_terms() if self.imitation is not None else (),
                                seed=cfg.seed)
         self.actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 1)
         self.eval_actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 2)
@@ -121,6 +127,10 @@ class Trainer:
     @classmethod
     def create(cls, cfg: TrainConfig, run_dir: str | Path) -> "Trainer":
         run_dir = Path(run_dir)
+        if cfg.algo == "efficient-imitate" and not cfg.is_toy:
+            from emts.training.efficient_imitate import demo_roots
+
+            demo_roots(tuple(cfg.imitation.data), cfg.scenario)  # missing demonstrations: fail before writing
         if latest_checkpoint(run_dir) is not None:
             raise UserError(f"{run_dir} already holds a training run; continue it with `emts train --resume {run_dir}` "
                             "or choose another --out")
@@ -215,6 +225,8 @@ class Trainer:
     def sample_batch(self, batch_size: int):
         """One training batch of unrolls from the agent's replay. Hook: EfficientImitate replaces
         this to mix in expert demonstrations (half of each batch)."""
+        if self.imitation is not None:
+            return self.imitation.sample_batch(self.replay, batch_size, self.sample_rng)
         t = self.cfg.targets
         pos = self.replay.sample_positions(batch_size, self.sample_rng)
         return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
