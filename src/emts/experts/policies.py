@@ -1,8 +1,8 @@
 """MetaDrive policies behind the expert drivers (imports MetaDrive: load lazily).
 
 :class:`StyledIDMPolicy` is MetaDrive's :class:`IDMPolicy` (IDM longitudinal control, PID
-lane tracking, gap-based lane changes) with two changes that make driving styles tunable
-and safe enough to demonstrate with:
+lane tracking, gap-based lane changes) with changes that make driving styles tunable and safe
+enough to demonstrate with (all measured to matter, see docs/experts.md):
 
 * **cut-in awareness.** MetaDrive's IDM brakes only for vehicles assigned to its own lane,
   so a traffic car changing into the ego's lane is invisible until the collision (the most
@@ -10,17 +10,21 @@ and safe enough to demonstrate with:
   ``CUT_IN_LATERAL`` m of the ego's lane centre (or of the lane it is steering to), or will be
   within ``CUT_IN_LOOKAHEAD`` s at its lateral speed, and ahead within ``MAX_LONG_DIST`` (or
   beside the ego, up to ``CUT_IN_ALONGSIDE`` m behind) also counts as the front vehicle.
+* **conflicts.** A predicted conflict (another vehicle at constant velocity within
+  ``CONFLICT_LATERAL`` x ``CONFLICT_LONGITUDINAL`` m of the ego's predicted position along its
+  path within ``CONFLICT_HORIZON`` s: merges, crossings) is braked for as a standing obstacle.
+* **SI units and curves.** Longitudinal control is IDM in SI units (:meth:`_idm`), and the target
+  speed is capped ahead of curves by ``sqrt(LATERAL_ACCEL * radius)``.
 * **overtaking trigger.** MetaDrive's IDM considers a lane change only while its own speed
   and the front car's speed both differ from ``NORMAL_SPEED`` by more than 3 km/h, and
   compares lanes by the speed of their front cars only. Here a lane change is considered
   whenever the car ahead (within ``OVERTAKE_DIST``) is slower than the target speed by more
   than ``LANE_CHANGE_SPEED_INCREASE``; a neighbouring lane wins when its expected speed (its
   front car's speed plus ``GAP_GAIN`` km/h per metre of free gap beyond 10 m, or
-  ``MAX_SPEED`` if it is free within ``OVERTAKE_DIST``) exceeds the
-  current lane's by that margin and it has ``SAFE_LANE_CHANGE_DISTANCE`` m free ahead and
-  ``SAFE_BACK_DISTANCE`` m free behind. ``LANE_CHANGE_FREQ`` steps must pass between changes.
-
-Mandatory merges (fewer lanes ahead) keep MetaDrive's logic.
+  ``MAX_SPEED`` if it is free within ``OVERTAKE_DIST``) exceeds the current lane's by that
+  margin and it has ``SAFE_LANE_CHANGE_DISTANCE`` m free ahead and ``SAFE_BACK_DISTANCE`` m free
+  behind. ``LANE_CHANGE_FREQ`` steps must pass between changes. Mandatory merges (fewer lanes
+  ahead) keep MetaDrive's logic.
 
 :class:`DeterministicExpertPolicy` is MetaDrive's shipped PPO expert acting with its mean
 action (MetaDrive's default samples from the global numpy RNG, which makes demonstrations

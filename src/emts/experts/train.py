@@ -1,0 +1,324 @@
+"""Training and evaluation of an expert intention encoder against the frozen skill decoder.
+
+Windows: every ``stride``-th step t of an episode with a full horizon (``t + T <= L``) gives
+``(obs[t], speed[t], actions[t:t+T])``. Episodes are split into train and validation by a hash
+of (scenario, seed), so no window of a validation episode is ever trained on.
+
+Reported (``metrics``, also stored in the checkpoint):
+
+* ``val_mse``: mean squared action error ``decode(encoder(o), v0).actions`` vs the expert's next
+  T actions on validation windows (the paper's loss);
+* ``oracle_mse``: the best any latent can do with this decoder: ``z*`` per window found by
+  gradient descent (Adam in atanh space, several starts) through the frozen decoder;
+* ``repeat_first_mse``: holding the expert's first action for T steps (an oracle-ish constant
+  baseline: it knows a_t), ``mean_action_mse``: the training set's mean window;
+* ``sigma``: the fitted spread of the density (see :mod:`emts.experts.encoder`).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from emts.config import param
+from emts.errors import UserError
+
+
+@dataclass(frozen=True)
+class EncoderTrainConfig:
+    epochs: int = param(15, "passes over the training windows", low=1, high=10000)
+    batch_size: int = param(128, "windows per step", low=1, high=8192)
+    lr: float = param(1e-3, "AdamW learning rate (cosine decay to 5 %)", low=1e-6, high=1.0)
+    weight_decay: float = param(1e-2, "AdamW weight decay", low=0.0, high=1.0)
+    hidden: int = param(128, "width of the encoder MLP", low=8, high=2048)
+    dropout: float = param(0.2, "dropout on the CNN features and the hidden layer (training only)", low=0.0, high=0.9)
+    shift_px: int = param(2, "augmentation: random translation of the training views by up to this many pixels", low=0, high=20)
+    stride: int = param(2, "steps between training window starts", low=1, high=100)
+    val_stride: int = param(3, "steps between validation window starts", low=1, high=100)
+    val_share: float = param(0.2, "share of episodes held out for validation (split by episode)", low=0.0, high=0.9)
+    oracle_starts: int = param(4, "gradient-descent starts per window for the best-latent oracle", low=1, high=64)
+    oracle_steps: int = param(150, "Adam steps of the best-latent oracle", low=1, high=10000)
+    seed: int = param(0, "seed of initialisation and batching", low=0)
+    threads: int = param(1, "torch CPU threads", low=1, high=256)
+
+
+def is_validation(scenario: str, seed: int, share: float) -> bool:
+    return (zlib.crc32(f"{scenario}:{int(seed)}".encode()) & 0xFFFFFFFF) / 2 ** 32 < share
+
+
+@dataclass
+class Windows:
+    obs: torch.Tensor  # uint8 [M, 5, 84, 84]
+    speed: torch.Tensor  # float32 [M]
+    actions: torch.Tensor  # float32 [M, T, 2]
+    scenario: np.ndarray  # str [M]
+    seed: np.ndarray  # int [M]
+    t: np.ndarray  # int [M]
+
+    def __len__(self) -> int:
+        return int(self.speed.shape[0])
+
+    def subset(self, idx) -> "Windows":
+        idx = np.asarray(idx)
+        ti = torch.as_tensor(idx, dtype=torch.long)
+        return Windows(self.obs[ti], self.speed[ti], self.actions[ti], self.scenario[idx], self.seed[idx], self.t[idx])
+
+
+def episode_windows(ep: dict, T: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    L = int(ep["length"])
+    starts = np.arange(0, L - T + 1, stride)
+    acts = np.stack([ep["actions"][t:t + T] for t in starts]) if len(starts) else np.zeros((0, T, 2), np.float32)
+    return ep["obs"][starts], ep["speed_mps"][starts], acts, starts
+
+
+def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, progress: bool = True,
+                 require_train: bool = True) -> tuple[Windows, Windows, dict[str, Any]]:
+    """Train and validation windows pooled over datasets of one expert."""
+    from tqdm import tqdm
+
+    from emts.experts.dataset import DemoDataset
+
+    dsets = [DemoDataset.open(d) for d in dirs]
+    experts = sorted({d.expert for d in dsets})
+    if len(experts) != 1:
+        raise UserError(f"one encoder per expert: the datasets hold {experts}; pass the datasets of one expert")
+    parts: dict[str, list] = {"train": [], "val": []}
+    split: dict[str, dict[str, list[int]]] = {}
+    total = sum(len(d) for d in dsets)
+    bar = tqdm(total=total, desc="loading episodes", unit="ep", disable=not progress, dynamic_ncols=True)
+    for d in dsets:
+        val_seeds = [s for s in d.seeds if is_validation(d.scenario, s, cfg.val_share)]
+        if 0 < cfg.val_share < 1 and not val_seeds and len(d.seeds) > 1:
+            val_seeds = [d.seeds[-1]]
+        split.setdefault(d.scenario, {"train": [], "val": []})
+        for s in d.seeds:
+            ep = d.load(s)
+            which = "val" if s in val_seeds else "train"
+            o, v, a, t = episode_windows(ep, T, cfg.val_stride if which == "val" else cfg.stride)
+            if len(t):
+                parts[which].append((o, v, a, np.full(len(t), d.scenario), np.full(len(t), s), t))
+            split[d.scenario][which].append(int(s))
+            bar.update(1)
+    bar.close()
+
+    def cat(items) -> Windows:
+        if not items:
+            return Windows(torch.zeros((0, 5, 84, 84), dtype=torch.uint8), torch.zeros(0), torch.zeros((0, T, 2)),
+                           np.zeros(0, str), np.zeros(0, int), np.zeros(0, int))
+        return Windows(torch.from_numpy(np.concatenate([i[0] for i in items])),
+                       torch.from_numpy(np.concatenate([i[1] for i in items]).astype(np.float32)),
+                       torch.from_numpy(np.concatenate([i[2] for i in items]).astype(np.float32)),
+                       np.concatenate([i[3] for i in items]), np.concatenate([i[4] for i in items]),
+                       np.concatenate([i[5] for i in items]))
+
+    train, val = cat(parts["train"]), cat(parts["val"])
+    if len(train) == 0 and require_train:
+        raise UserError(f"no training windows of {T} steps in {[str(d) for d in dirs]}; collect more episodes")
+    info = {"expert": experts[0], "datasets": [str(d.root) for d in dsets], "split": split,
+            "train_windows": len(train), "val_windows": len(val)}
+    return train, val, info
+
+
+def decoder_sha(decoder) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(decoder.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _freeze(decoder):
+    decoder.eval()
+    for p in decoder.parameters():
+        p.requires_grad_(False)
+    return decoder
+
+
+def _batched(n: int, bs: int):
+    for i in range(0, n, bs):
+        yield slice(i, min(i + bs, n))
+
+
+@torch.no_grad()
+def predict(bank, w: Windows, bs: int = 512) -> torch.Tensor:
+    """Latents ``[M, d]`` of a one-expert bank on windows."""
+    bank.eval()
+    out = [bank(w.obs[s], w.speed[s])[:, 0] for s in _batched(len(w), bs)]
+    return torch.cat(out) if out else torch.zeros((0, bank.latent_dim))
+
+
+def action_mse(decoder, z: torch.Tensor, w: Windows, bs: int = 2048) -> torch.Tensor:
+    """Per-window MSE ``[M]`` of decoded actions vs the window's actions."""
+    with torch.no_grad():
+        out = [(decoder.actions(z[s], w.speed[s]) - w.actions[s]).pow(2).mean((-1, -2)) for s in _batched(len(w), bs)]
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def oracle_latents(decoder, w: Windows, starts: int = 4, steps: int = 150, init: torch.Tensor | None = None,
+                   seed: int = 0, bs: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Best latent per window by gradient descent through the frozen decoder: ``(z* [M, d], mse [M])``."""
+    from emts.experts.encoder import _atanh
+
+    g = torch.Generator().manual_seed(seed)
+    d = decoder.latent_dim
+    zs, ms = [], []
+    for s in _batched(len(w), bs):
+        n = s.stop - s.start
+        inits = [torch.zeros(n, d)] + [torch.randn(n, d, generator=g) * 0.8 for _ in range(starts - 1)]
+        if init is not None:
+            inits[-1] = _atanh(init[s].clone())
+        u = torch.stack(inits, 0).clone().requires_grad_(True)  # [S, n, d]
+        v0 = w.speed[s].expand(len(inits), n)
+        target = w.actions[s].expand(len(inits), *w.actions[s].shape)
+        opt = torch.optim.Adam([u], lr=0.1)
+        for k in range(steps):
+            if k == steps * 2 // 3:
+                for gr in opt.param_groups:
+                    gr["lr"] = 0.02
+            opt.zero_grad()
+            z = torch.tanh(u)
+            loss = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
+            loss.sum().backward()
+            opt.step()
+        with torch.no_grad():
+            z = torch.tanh(u)
+            mse = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
+            best = mse.argmin(0)
+            zs.append(z[best, torch.arange(n)])
+            ms.append(mse[best, torch.arange(n)])
+    return (torch.cat(zs), torch.cat(ms)) if zs else (torch.zeros((0, d)), torch.zeros(0))
+
+
+def evaluate_encoder(bank, decoder, train: Windows | None, val: Windows, cfg: EncoderTrainConfig,
+                     mean_window: torch.Tensor | None = None) -> dict[str, Any]:
+    """Validation metrics of a one-expert bank (see the module docstring)."""
+    from emts.experts.encoder import SIGMA_MAX, SIGMA_MIN, _atanh
+
+    mu = predict(bank, val)
+    mse = action_mse(decoder, mu, val)
+    z_star, oracle = oracle_latents(decoder, val, cfg.oracle_starts, cfg.oracle_steps, init=mu, seed=cfg.seed)
+    first = val.actions[:, :1].expand_as(val.actions)
+    repeat_first = (first - val.actions).pow(2).mean((-1, -2))
+    if mean_window is None:
+        mean_window = train.actions.mean(0) if train is not None and len(train) else val.actions.mean(0)
+    mean_act = (mean_window[None] - val.actions).pow(2).mean((-1, -2))
+    resid = _atanh(z_star) - _atanh(mu)
+    sigma = resid.pow(2).mean(0).sqrt().clamp(SIGMA_MIN, SIGMA_MAX) if len(val) else torch.full((decoder.latent_dim,), 0.5)
+    per_scenario = {}
+    for sc in sorted(set(val.scenario.tolist())):
+        sel = torch.as_tensor(val.scenario == sc)
+        per_scenario[sc] = {"windows": int(sel.sum()), "val_mse": float(mse[sel].mean()), "oracle_mse": float(oracle[sel].mean())}
+    return {
+        "val_windows": len(val), "val_mse": float(mse.mean()), "oracle_mse": float(oracle.mean()),
+        "repeat_first_mse": float(repeat_first.mean()), "mean_action_mse": float(mean_act.mean()),
+        "val_mse_throttle": float(((decoder.actions(mu, val.speed) - val.actions)[..., 0] ** 2).mean()) if len(val) else 0.0,
+        "val_mse_steer": float(((decoder.actions(mu, val.speed) - val.actions)[..., 1] ** 2).mean()) if len(val) else 0.0,
+        "sigma": sigma.tolist(), "per_scenario": per_scenario, "mean_window": mean_window.tolist(),
+    }
+
+
+def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig, log_csv: str | Path | None = None,
+                  progress: bool = True):
+    """Fit a one-expert :class:`EncoderBank` with the decoder frozen; returns ``(bank, history)``.
+
+    The decoder's parameters are never updated (``requires_grad`` off, no optimiser holds them);
+    the best epoch on validation MSE is kept.
+    """
+    from tqdm import tqdm
+
+    from emts.experts.encoder import EncoderBank
+    from emts.utils.io import atomic_path
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    decoder = _freeze(decoder)
+    bank = EncoderBank(1, decoder.latent_dim, cfg.hidden, cfg.dropout)
+    opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, -(-len(train) // cfg.batch_size))
+    total = cfg.epochs * steps_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(k, total) / total)))
+    g = torch.Generator().manual_seed(cfg.seed)
+    history: list[dict[str, float]] = []
+    best_state, best_val = None, float("inf")
+    bar = tqdm(range(cfg.epochs), desc="encoder", unit="epoch", disable=not progress, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for epoch in bar:
+        bank.train()
+        perm = torch.randperm(len(train), generator=g)
+        tot, cnt = 0.0, 0
+        for s in _batched(len(train), cfg.batch_size):
+            idx = perm[s]
+            obs = train.obs[idx]
+            if cfg.shift_px:
+                dy, dx = (int(v) for v in torch.randint(-cfg.shift_px, cfg.shift_px + 1, (2,), generator=g))
+                obs = torch.roll(obs, (dy, dx), dims=(2, 3))
+            z = bank(obs, train.speed[idx])[:, 0]
+            loss = (decoder.actions(z, train.speed[idx]) - train.actions[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            tot += float(loss.detach()) * len(idx)
+            cnt += len(idx)
+        train_mse = tot / max(cnt, 1)
+        val_mse = float(action_mse(decoder, predict(bank, val), val).mean()) if len(val) else train_mse
+        row = {"epoch": epoch + 1, "train_mse": train_mse, "val_mse": val_mse, "lr": opt.param_groups[0]["lr"],
+               "seconds": time.perf_counter() - t0}
+        history.append(row)
+        if val_mse < best_val:
+            best_val, best_state = val_mse, {k: v.clone() for k, v in bank.state_dict().items()}
+        bar.set_postfix(train=f"{train_mse:.4f}", val=f"{val_mse:.4f}")
+        if log_csv is not None:
+            with atomic_path(log_csv) as tmp:
+                with open(tmp, "w", newline="") as fh:
+                    wr = csv.DictWriter(fh, fieldnames=list(row))
+                    wr.writeheader()
+                    wr.writerows(history)
+    bar.close()
+    if best_state is not None:
+        bank.load_state_dict(best_state)
+    return bank.eval(), history
+
+
+def resolve_decoder(path: str | None = None):
+    """The frozen skill decoder: the shipped one, or the one in a skill-VAE checkpoint."""
+    try:
+        from emts.skills.vae import load_default_decoder, load_skill_model
+    except ImportError:
+        raise UserError("the skill decoder (emts.skills) is not available in this build") from None
+    dec = load_skill_model(path).decoder if path else load_default_decoder()
+    return _freeze(dec)
+
+
+def run_training(dirs: Sequence[str], out: str | Path, cfg: EncoderTrainConfig, decoder_path: str | None = None,
+                 progress: bool = True) -> dict[str, Any]:
+    """``emts experts train``: load windows, train, evaluate, fit the spread, save checkpoint + logs."""
+    from emts.experts.encoder import save_encoder
+    from emts.utils.io import atomic_write_json
+
+    torch.set_num_threads(cfg.threads)
+    decoder = resolve_decoder(decoder_path)
+    before = decoder_sha(decoder)
+    train, val, info = load_windows(dirs, decoder.horizon, cfg, progress)
+    out = Path(out)
+    log_csv = out.with_suffix(".train.csv")
+    bank, history = train_encoder(train, val, decoder, cfg, log_csv, progress)
+    if decoder_sha(decoder) != before:  # cannot happen: the decoder is frozen; guard the claim anyway
+        raise RuntimeError("skill decoder parameters changed during encoder training")
+    metrics = evaluate_encoder(bank, decoder, train, val if len(val) else train, cfg)
+    from emts.config import to_dict
+
+    meta = {"expert": info["expert"], "decoder_sha": before, "decoder_path": decoder_path or "default",
+            "horizon": decoder.horizon, "train_config": to_dict(cfg), "data": info, "metrics": metrics,
+            "history": history[-1] if history else {}}
+    save_encoder(out, bank, torch.tensor(metrics["sigma"]), meta)
+    atomic_write_json(out.with_suffix(".metrics.json"), {k: v for k, v in meta.items()})
+    return meta

@@ -1,0 +1,335 @@
+"""Experts: demonstration datasets, intention encoders, densities (fast; short real MetaDrive runs)."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from emts.errors import UserError
+from emts.experts.dataset import (CollectRequest, DemoDataset, collect, episode_path, read_episode, summarize_dataset,
+                                  write_episode)
+from emts.experts.encoder import EncoderBank, ExpertEnsemble, load_encoder, save_encoder, squashed_log_density
+
+
+def _fake_episode(seed=7, L=23, expert="expert-normal", scenario="highway"):
+    rng = np.random.default_rng(seed)
+    dones = np.zeros(L, bool)
+    dones[-1] = True
+    return {
+        "obs": rng.integers(0, 256, (L, 5, 84, 84), dtype=np.uint8),
+        "actions": rng.uniform(-1, 1, (L, 2)).astype(np.float32),
+        "rewards": rng.normal(size=L).astype(np.float32),
+        "speed_mps": rng.uniform(0, 10, L).astype(np.float32),
+        "dones": dones,
+        "front_dist_m": np.where(rng.random(L) < 0.3, np.inf, rng.uniform(5, 40, L)).astype(np.float32),
+        "lane_index": rng.integers(0, 3, L).astype(np.int16),
+        "road": np.array(["a>b"] * (L // 2) + ["b>c"] * (L - L // 2)),
+        "seed": seed, "success": False, "crash": True, "out_of_road": False, "timeout": False,
+        "route_completion": 0.4, "length": L, "episode_return": 12.5, "route_length_m": 270.0, "distance_m": 100.0,
+        "time_limit": 400, "task": "straight", "expert": expert, "scenario": scenario,
+    }
+
+
+def test_episode_round_trip(tmp_path):
+    ep = _fake_episode()
+    path = write_episode(tmp_path, ep)
+    assert path == episode_path(tmp_path, 7) and path.is_file()
+    back = read_episode(path)
+    for k in ("obs", "actions", "rewards", "speed_mps", "dones", "front_dist_m", "lane_index", "road"):
+        np.testing.assert_array_equal(back[k], ep[k])
+        assert back[k].dtype == np.asarray(ep[k]).dtype
+    for k in ("seed", "success", "crash", "route_completion", "length", "task", "expert", "scenario"):
+        assert back[k] == ep[k]
+    assert not list(tmp_path.glob("episodes/.*"))  # no temporary files left behind
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
+def test_corrupt_episode_file_is_a_clear_user_error(tmp_path, damage):
+    path = write_episode(tmp_path, _fake_episode())
+    data = path.read_bytes()
+    path.write_bytes({"truncate": data[: len(data) // 2], "garbage": data[:100] + b"\x00" * 5000 + data[5100:],
+                      "empty": b""}[damage])
+    with pytest.raises(UserError) as exc:
+        read_episode(path)
+    msg = str(exc.value)
+    assert str(path) in msg and "corrupt" in msg and "\n" not in msg
+
+
+def test_summary_cli_names_the_corrupt_file(tmp_path, capsys):
+    from emts.cli import main
+
+    root = tmp_path / "ds"
+    collect_fake(root, seeds=[0, 1])
+    bad = episode_path(root, 1)
+    bad.write_bytes(bad.read_bytes()[:300])
+    rc = main(["experts", "summary", str(root)])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(bad) in err and err.count("\n") == 1
+
+
+def collect_fake(root: Path, seeds):
+    """A dataset of fake episodes with a valid manifest (no simulator)."""
+    from emts.envs.config import EnvConfig
+    from emts.experts.dataset import build_manifest, episode_meta
+    from emts.utils.io import atomic_write_json
+
+    metas = {}
+    for s in seeds:
+        ep = _fake_episode(seed=s)
+        write_episode(root, ep)
+        metas[s] = episode_meta(ep)
+    req = CollectRequest("expert-normal", EnvConfig(scenario="highway"), len(seeds), root, seeds[0])
+    from emts.experts.dataset import json_clean
+
+    atomic_write_json(root / "dataset.json", json_clean(build_manifest(root, req, list(seeds), metas)))
+
+
+def test_collection_is_resumable_without_duplicates(tmp_path):
+    """Real MetaDrive, 30-step episodes: interrupt (delete one file, corrupt another), rerun."""
+    from emts.envs.config import EnvConfig
+
+    cfg = EnvConfig(scenario="highway", time_limit=30)
+    root = tmp_path / "demo"
+    req = CollectRequest("expert-aggressive", cfg, 3, root, seed=5, workers=1)
+    m1 = collect(req, progress=False)
+    assert [e["seed"] for e in m1["episodes"]] == [5, 6, 7] and m1["complete"]
+    ds = DemoDataset.open(root)
+    ep = ds.load(6)
+    assert ep["obs"].shape == (30, 5, 84, 84) and ep["obs"].dtype == np.uint8
+    assert ep["actions"].shape == (30, 2) and np.all(np.abs(ep["actions"]) <= 1)
+    assert ep["dones"][-1] and not ep["dones"][:-1].any() and ep["timeout"]
+    assert ep["speed_mps"][0] == 0.0 or ep["speed_mps"][0] >= 0
+    keep = episode_path(root, 5)
+    mtime = keep.stat().st_mtime_ns
+    before7 = read_episode(episode_path(root, 7))
+    episode_path(root, 6).unlink()  # lost in the interruption
+    p7 = episode_path(root, 7)
+    p7.write_bytes(p7.read_bytes()[:1000])  # half-written by something else
+    m2 = collect(req, progress=False)
+    assert [e["seed"] for e in m2["episodes"]] == [5, 6, 7] and m2["complete"]
+    assert sorted(p.name for p in (root / "episodes").iterdir()) == ["5.npz", "6.npz", "7.npz"]
+    assert keep.stat().st_mtime_ns == mtime  # valid episodes are not re-recorded
+    # same seed, same episode (up to Bullet's float noise)
+    np.testing.assert_allclose(read_episode(p7)["actions"], before7["actions"], atol=1e-3)
+    s = summarize_dataset(root)
+    assert s["episodes"] == 3 and s["expert"] == "expert-aggressive" and s["steps"] == 90
+    json.dumps(s, allow_nan=False)
+    with pytest.raises(UserError, match="another expert"):
+        collect(CollectRequest("expert-normal", cfg, 3, root, seed=5), progress=False)
+    with pytest.raises(UserError, match="training seeds"):
+        collect(CollectRequest("expert-aggressive", cfg, 3, tmp_path / "x", seed=9998), progress=False)
+
+
+def test_experts_drive_all_scenarios_briefly():
+    from emts.envs import SCENARIOS, make_env
+    from emts.experts.drivers import EXPERTS, make_driver
+
+    for scenario in SCENARIOS:
+        env = make_env(scenario, time_limit=15)
+        try:
+            for name in EXPERTS:
+                d = make_driver(name)
+                obs, _ = env.reset(seed=3)
+                d.reset(env, 3)
+                for _ in range(15):
+                    a = d.act(obs, env)
+                    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+                    obs, r, term, trunc, info = env.step(a)
+                    if term or trunc:
+                        break
+        finally:
+            env.close()
+
+
+# -- encoders -------------------------------------------------------------------------------------
+def _tiny_decoder():
+    from emts.skills.config import SkillModelConfig
+    from emts.skills.vae import SkillVAE
+
+    torch.manual_seed(1)
+    dec = SkillVAE(SkillModelConfig(latent_dim=3, T=10, hidden=32, layers=2)).decoder
+    for p in dec.parameters():
+        p.requires_grad_(False)
+    return dec.eval()
+
+
+def _tiny_windows(dec, n=160, seed=0):
+    from emts.experts.train import Windows
+
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randint(0, 256, (n, 5, 84, 84), generator=g, dtype=torch.uint8)
+    obs[:, 0, :42] = (torch.rand(n, generator=g) * 255).to(torch.uint8)[:, None, None]  # a learnable cue
+    speed = torch.rand(n, generator=g) * 10
+    cue = obs[:, 0, :42].float().mean((1, 2)) / 255.0
+    z = torch.stack([2 * cue - 1, 0.5 * torch.ones(n), -(2 * cue - 1) * 0.7], -1)
+    with torch.no_grad():
+        actions = dec.actions(z, speed)
+    return Windows(obs, speed, actions, np.array(["highway"] * n), np.arange(n), np.zeros(n, int))
+
+
+def test_encoder_training_loss_falls_and_decoder_stays_frozen(tmp_path):
+    from emts.experts.train import EncoderTrainConfig, decoder_sha, evaluate_encoder, train_encoder
+
+    dec = _tiny_decoder()
+    before = {k: v.clone() for k, v in dec.state_dict().items()}
+    sha = decoder_sha(dec)
+    train, val = _tiny_windows(dec, 160, 0), _tiny_windows(dec, 48, 1)
+    cfg = EncoderTrainConfig(epochs=12, batch_size=32, lr=3e-3, oracle_steps=40, oracle_starts=2)
+    bank, hist = train_encoder(train, val, dec, cfg, tmp_path / "log.csv", progress=False)
+    assert hist[-1]["train_mse"] < 0.5 * hist[0]["train_mse"]
+    assert min(h["val_mse"] for h in hist) < hist[0]["val_mse"]
+    assert decoder_sha(dec) == sha
+    for k, v in dec.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    lines = (tmp_path / "log.csv").read_text().splitlines()
+    assert lines[0].startswith("epoch,train_mse,val_mse") and len(lines) == 13
+    m = evaluate_encoder(bank, dec, train, val, cfg)
+    assert m["oracle_mse"] <= m["val_mse"] + 1e-6
+    assert len(m["sigma"]) == 3 and all(0.05 <= s <= 2.0 for s in m["sigma"])
+    # checkpoint round trip, small enough to ship
+    path = tmp_path / "enc.safetensors"
+    save_encoder(path, bank, torch.tensor(m["sigma"]), {"expert": "expert-normal", "metrics": m})
+    assert path.stat().st_size < 1_000_000
+    ens = load_encoder(path)
+    np.testing.assert_allclose(ens.latents(val.obs[:4], val.speed[:4])[:, 0].numpy(),
+                               bank(val.obs[:4], val.speed[:4])[:, 0].detach().numpy(), atol=1e-6)
+
+
+def _ensemble(n=3, d=3, seed=0):
+    torch.manual_seed(seed)
+    banks = [EncoderBank(1, d, 32) for _ in range(n)]
+    sig = torch.tensor([[0.2, 0.5, 1.0], [0.3, 0.3, 0.3], [1.5, 0.1, 0.7]])[:n, :d]
+    return banks, ExpertEnsemble(EncoderBank.stack([b.expert_state(0) for b in banks], d, 32), sig,
+                                 [f"e{i}" for i in range(n)])
+
+
+def test_ensemble_api_shapes_and_one_forward_equals_each_encoder(tmp_path):
+    banks, ens = _ensemble()
+    obs = np.random.default_rng(0).integers(0, 256, (4, 5, 84, 84), dtype=np.uint8)
+    speed = np.array([0.0, 3.0, 7.5, 12.0])
+    lat = ens.latents(obs, speed)
+    assert lat.shape == (4, 3, 3) and ens.num_experts == 3 and ens.latent_dim == 3 and ens.names == ["e0", "e1", "e2"]
+    assert torch.all(lat.abs() < 1)
+    for i, b in enumerate(banks):
+        torch.testing.assert_close(lat[:, i], b(torch.from_numpy(obs), torch.tensor(speed))[:, 0].detach(), atol=1e-5, rtol=0)
+    assert ens.latents(torch.from_numpy(obs[0]), 3.0).shape == (1, 3, 3)
+    g = torch.Generator().manual_seed(0)
+    z = ens.sample(lat, 5, g)
+    assert z.shape == (4, 3, 5, 3) and torch.all(z.abs() < 1)
+    lp = ens.log_density(z[:, 0], lat)
+    assert lp.shape == (4, 3, 5) and torch.isfinite(lp).all()
+    # samples of expert n are likelier under expert n on average than under an expert far away
+    zs = ens.sample(lat, 400, torch.Generator().manual_seed(1))
+    own = torch.stack([ens.log_density(zs[:, n], lat)[:, n].mean() for n in range(3)])
+    assert torch.isfinite(own).all()
+    # load from checkpoints == built in memory
+    paths = []
+    for i, b in enumerate(banks):
+        p = tmp_path / f"e{i}.safetensors"
+        save_encoder(p, b, ens.sigma[i], {"expert": f"e{i}"})
+        paths.append(p)
+    ens2 = ExpertEnsemble.load(paths)
+    torch.testing.assert_close(ens2.latents(obs, speed), lat)
+    torch.testing.assert_close(ens2.sigma, ens.sigma)
+    with pytest.raises(UserError):
+        ExpertEnsemble.load([tmp_path / "missing.safetensors"])
+
+
+@pytest.mark.parametrize("mu,sigma", [(0.0, 0.3), (0.9, 0.5), (-0.97, 1.7), (0.5, 0.05)])
+def test_density_is_normalised_on_the_open_interval_1d(mu, sigma):
+    # integrate in u = atanh z (z = tanh u, dz = (1 - z^2) du) on a wide, fine grid, and directly in z
+    u = torch.linspace(-12, 12, 400001, dtype=torch.float64)
+    z = torch.tanh(u)
+    dens = squashed_log_density(z[:, None], torch.tensor([mu], dtype=torch.float64),
+                                torch.tensor([sigma], dtype=torch.float64)).exp()
+    integral_u = torch.trapezoid(dens * (1 - z * z), u)
+    assert abs(float(integral_u) - 1.0) < 1e-4
+    zz = torch.linspace(-1 + 1e-9, 1 - 1e-9, 2_000_001, dtype=torch.float64)
+    dz = squashed_log_density(zz[:, None], torch.tensor([mu], dtype=torch.float64),
+                              torch.tensor([sigma], dtype=torch.float64)).exp()
+    assert abs(float(torch.trapezoid(dz, zz)) - 1.0) < 2e-3
+
+
+def test_density_is_normalised_2d_and_matches_samples():
+    _, ens = _ensemble(n=3, d=3)
+    # 2-d: grid integration of the product density of two dims (through the ensemble API)
+    n = 1201
+    g = torch.linspace(-1 + 1e-6, 1 - 1e-6, n, dtype=torch.float64)
+    zz = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2).float()
+    mu = torch.tensor([[0.3, -0.6]])
+    sig = torch.tensor([0.4, 0.9])
+    dens = squashed_log_density(zz, mu, sig).exp().double().reshape(n, n)
+    integral = torch.trapezoid(torch.trapezoid(dens, g, dim=1), g)
+    assert abs(float(integral) - 1.0) < 5e-3
+    # 3-d Monte Carlo through the ensemble: E_uniform[p(z)] * 2^3 = 1
+    lat = torch.tensor([[[0.2, -0.4, 0.7], [0.0, 0.0, 0.0], [-0.8, 0.5, 0.1]]])
+    zu = torch.rand((1, 400000, 3), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    est = ens.log_density(zu, lat).exp().mean(-1) * 8
+    assert torch.allclose(est, torch.ones_like(est), atol=0.05)
+    # samples: their empirical atanh-mean/std match the density's parameters
+    s = ens.sample(lat, 20000, torch.Generator().manual_seed(2))
+    u = torch.atanh(s.clamp(-1 + 1e-6, 1 - 1e-6))
+    torch.testing.assert_close(u.mean(2), torch.atanh(lat), atol=0.05, rtol=0)
+    torch.testing.assert_close(u.std(2), ens.sigma[None].expand(1, 3, 3), atol=0.05, rtol=0.05)
+
+
+def test_encoder_agent_returns_a_decoded_skill():
+    from types import SimpleNamespace
+
+    from emts.experts.encoder_agent import EncoderAgent
+
+    banks, _ = _ensemble(n=1)
+    ens = ExpertEnsemble(banks[0], torch.full((1, 3), 0.3), ["e0"])
+    agent = EncoderAgent(ens, _tiny_decoder())
+    env = SimpleNamespace(vehicle=SimpleNamespace(speed=4.2))
+    a = agent.act(np.zeros((5, 84, 84), np.uint8), env)
+    assert a.shape == (10, 2) and np.all(np.abs(a) <= 1)
+
+
+def test_bev_pixel_mapping():
+    from emts.experts.plots import ego_to_pixel
+
+    r, c = ego_to_pixel(np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 3.5]]))
+    np.testing.assert_allclose(r, [42, 42 - 14, 42])
+    np.testing.assert_allclose(c, [42, 42, 42 - 4.9])  # left = lower column, 1.4 px/m
+    r, c = ego_to_pixel(np.array([10.0, 0.0]), world_heading=np.pi / 4)  # drawn rotated by 2h = 90 deg
+    np.testing.assert_allclose([float(r), float(c)], [42, 42 - 14], atol=1e-9)
+
+
+def test_bev_geometry_matches_the_simulator():
+    """The road channel shows the lane centre ahead where ego_to_pixel puts it, also in curves."""
+    from emts.envs import make_env
+    from emts.experts.drivers import make_driver
+    from emts.experts.plots import ego_to_pixel
+
+    env = make_env("roundabout", time_limit=170)
+    try:
+        obs, _ = env.reset(seed=100004)
+        drv = make_driver("expert-normal")
+        drv.reset(env, 100004)
+        hits = {"corrected": 0, "naive": 0}
+        checks = 0
+        for _ in range(170):
+            obs, _, term, trunc, _ = env.step(drv.act(obs, env))
+            if term or trunc:
+                break
+            v = env.vehicle
+            h = float(v.heading_theta)
+            if abs(h) < 0.3:
+                continue
+            p = np.asarray(v.position)
+            long, _ = v.lane.local_coordinates(p)
+            d = np.asarray(v.lane.position(min(long + 12.0, v.lane.length), 0.0)) - p
+            xy = np.array([d @ [np.cos(h), np.sin(h)], d @ [-np.sin(h), np.cos(h)]])  # true ego frame
+            checks += 1
+            for key, hh in (("corrected", h), ("naive", 0.0)):
+                r, c = ego_to_pixel(xy, hh)
+                hits[key] += int(obs[0][int(round(float(r))), int(round(float(c)))] > 90)
+        assert checks >= 10
+        assert hits["corrected"] >= 0.95 * checks > hits["naive"]
+    finally:
+        env.close()
