@@ -100,6 +100,22 @@ def _project(z: np.ndarray) -> tuple[np.ndarray, list[str]]:
     return (z - mu) @ vt[:3].T, ["PC1", "PC2", "PC3"]
 
 
+SEGMENT = 6  # consecutive windows (stride 5 steps: 3 s) per segment
+
+
+def _segments(z: np.ndarray, labels: np.ndarray, groups: np.ndarray, k: int = SEGMENT):
+    """Features of k consecutive windows of one episode: mean and std of their latents."""
+    feats, ys, gs = [], [], []
+    for g in np.unique(groups):
+        sel = np.nonzero(groups == g)[0]
+        for i in range(0, len(sel) - k + 1, k):
+            chunk = z[sel[i:i + k]]
+            feats.append(np.concatenate([chunk.mean(0), chunk.std(0)]))
+            ys.append(labels[sel[i]])
+            gs.append(g)
+    return np.asarray(feats), np.asarray(ys), np.asarray(gs)
+
+
 def separability(feats: np.ndarray, labels: np.ndarray, groups: np.ndarray, seed: int = 0) -> dict[str, Any]:
     """Nearest-centroid and logistic-regression accuracy, fit on half the groups (episodes), tested on the rest."""
     uniq = np.unique(groups)
@@ -175,8 +191,17 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     z_star, z_mse = oracle_latents(dec, w, starts=4, steps=150, seed=seed)
     true_int = separability(z_star.numpy(), demo, episode, seed)
     true_int["oracle_mse"] = float(z_mse.mean())
+    # styles show over a few seconds: mean and spread of the latents over SEGMENT consecutive windows
+    seg_own = seg_true = None
+    if own_rows:
+        f_own, y_own, g_own = _segments(lat[idx[:, 0], idx[:, 1]], np.array(ens.names)[idx[:, 1]], episode[idx[:, 0]])
+        seg_own = separability(f_own, y_own, g_own, seed) if len(f_own) > 10 else None
+    f_t, y_t, g_t = _segments(z_star.numpy(), demo, episode)
+    seg_true = separability(f_t, y_t, g_t, seed) if len(f_t) > 10 else None
     result = {"encoders": ens.names, "windows": int(M), "datasets": list(map(str, dirs)),
-              "same_observations": same_obs, "own_demonstrations": own, "best_latents_of_true_actions": true_int}
+              "same_observations": same_obs, "own_demonstrations": own, "best_latents_of_true_actions": true_int,
+              "segment_windows": SEGMENT, "segment_seconds": SEGMENT * 0.5,
+              "own_demonstrations_segments": seg_own, "best_latents_of_true_actions_segments": seg_true}
     atomic_write_json(out / "separability.json", result)
 
     # -- latent space -------------------------------------------------------------------------
@@ -184,8 +209,10 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     pairs = [(0, 1)] if proj.shape[-1] == 2 else [(0, 1), (0, 2), (1, 2)] if proj.shape[-1] >= 3 else [(0, 0)]
     fig, axs = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 4.2), squeeze=False)
     for ax, (a, b) in zip(axs[0], pairs):
+        show = np.random.default_rng(seed).permutation(M)[:1500]
         for n, name in enumerate(ens.names):
-            ax.scatter(proj[:, n, a], proj[:, n, b], s=4, alpha=0.35, color=COLORS[n % len(COLORS)], label=name)
+            ax.scatter(proj[show, n, a], proj[show, n, b], s=3, alpha=0.35, color=COLORS[n % len(COLORS)], label=name,
+                       rasterized=True)
         ax.set_xlabel(axes[a])
         ax.set_ylabel(axes[b])
         if d <= 3:
@@ -193,11 +220,11 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
             ax.set_ylim(-1, 1)
         ax.set_aspect("equal")
     axs[0][0].legend(markerscale=4, fontsize=8, loc="best")
-    fig.suptitle(f"expert latents on {M} held-out observations (logistic accuracy "
+    fig.suptitle(f"expert latents on held-out observations ({min(M, 1500)} of {M} shown; logistic accuracy "
                  f"{same_obs['logistic_accuracy']:.2f}, chance {same_obs['chance']:.2f})", fontsize=10)
     fig.tight_layout()
     with atomic_path(out / "latent_space.png") as tmp:
-        fig.savefig(tmp, dpi=130, format="png")
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
     # -- decoded intentions on the bird's-eye view ---------------------------------------------
@@ -241,5 +268,7 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
             "own_data_logistic_accuracy": own["logistic_accuracy"] if own else None,
             "own_data_centroid_accuracy": own["nearest_centroid_accuracy"] if own else None,
             "true_actions_logistic_accuracy": true_int["logistic_accuracy"],
+            "own_data_segment_logistic_accuracy": seg_own["logistic_accuracy"] if seg_own else None,
+            "true_actions_segment_logistic_accuracy": seg_true["logistic_accuracy"] if seg_true else None,
             "true_actions_centroid_accuracy": true_int["nearest_centroid_accuracy"],
             "chance": same_obs["chance"], "out": str(out), "detail": result}
