@@ -31,13 +31,17 @@ def _family_colours(names):
     return {n: cmap(i % 20) for i, n in enumerate(names)}
 
 
+def _family_grid(plt, n: int, cols: int = 4):
+    """One panel per family, ``cols`` to a row."""
+    rows = int(np.ceil(n / cols))
+    return plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), constrained_layout=True)
+
+
 def plot_library(lib, path: Path, per_family: int = 60, seed: int = 0) -> Path:
     """xy paths (start frame) of random trajectories of each family, coloured by v0."""
     plt = _plt()
     names = lib.family_names
-    cols = 4
-    rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), constrained_layout=True)
+    fig, axes = _family_grid(plt, len(names))
     rng = np.random.default_rng(seed)
     norm = plt.Normalize(0.0, float(lib.v0.max()))
     t = np.arange(lib.T + 1) * lib.params.dt
@@ -145,9 +149,7 @@ def plot_reconstructions(model, lib, path: Path, per_family: int = 3, seed: int 
 
     plt = _plt()
     names = lib.family_names
-    cols = 4
-    rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), constrained_layout=True)
+    fig, axes = _family_grid(plt, len(names))
     rng = np.random.default_rng(seed)
     colours = plt.get_cmap("tab10")
     for i, ax in enumerate(axes.flat):
