@@ -154,10 +154,12 @@ class CrashingToyEnv(ToyLaneEnv):
 
     def step(self, action):
         import os
-        from pathlib import Path
 
         self.count += 1
-        if self.count == self.crash_at and self.marker and not Path(self.marker).exists():
-            Path(self.marker).touch()
+        if self.count == self.crash_at and self.marker:
+            try:  # O_EXCL: when two workers get here at once, exactly one dies
+                os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            except FileExistsError:
+                return super().step(action)
             os._exit(3)
         return super().step(action)
