@@ -1,7 +1,9 @@
 """The paper's three MetaDrive scenarios as Gymnasium environments.
 
 * observation: MetaDrive's 5-channel 84x84 bird's-eye view (road and route, ego history,
-  vehicles at t, t-5, t-10), channel-first ``uint8`` [5, 84, 84] (pixel = round(255 * value)).
+  vehicles at t, t-5, t-10), channel-first ``uint8`` [5, 84, 84] (pixel = round(255 * value)),
+  in the true ego frame (forward up, 60 m across, 1.4 px/m in every channel): MetaDrive's own
+  view is rotated by twice the ego's heading, see :mod:`emts.envs.bev`.
 * action: ``[throttle, steer]`` in [-1, 1] (MetaDrive itself takes ``[steer, throttle]``).
 * reward: :mod:`emts.envs.reward`; every final ``info`` carries ``success``,
   ``route_completion``, ``crash``, ``out_of_road``, ``timeout`` and the episode ``return``.
@@ -105,11 +107,12 @@ class DrivingEnv(gym.Env):
     def _make_metadrive(self):
         prepare_metadrive(render_3d=False)
         from metadrive.component.pgblock.intersection import InterSection
-        from metadrive.envs.top_down_env import TopDownMetaDrive
+
+        from emts.envs.bev import ego_frame_metadrive_class
 
         # U-turn lanes exist only when the block is built with them (a class flag in MetaDrive).
         InterSection._enable_u_turn_flag = self.cfg.scenario == "intersection" and "uturn" in self.cfg.intersection_tasks
-        return TopDownMetaDrive(metadrive_config(self.cfg))
+        return ego_frame_metadrive_class()(metadrive_config(self.cfg))
 
     def _choose_intersection_task(self, seed: int) -> None:
         """Pick the task for this seed and steer MetaDrive's navigation to its exit."""

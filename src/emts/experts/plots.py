@@ -13,17 +13,8 @@
   latents ``z*`` of the demonstrators' actual next T actions (``best_latents_of_true_actions``:
   whether the intentions themselves are distinct in the decoder's latent space).
 
-Bird's-eye-view geometry (MetaDrive 0.4.3 ``TopDownMultiChannel``, measured against simulator
-positions, see docs/experts.md): the ego's centre is pixel (row 42, column 42), forward is up and
-the ego's left is towards lower columns. The road and vehicle channels (0, 2-4) span 60 m
-(1.4 px/m; a 3.5 m lane is 5 px) and the ego-history channel (1) 30 m (2.8 px/m). Only the
-ego-history channel is drawn in the true ego frame: the road and vehicle channels are rotated by
-the *world* heading the wrong way round, i.e. by ``2 h`` relative to the ego frame (exact when the
-ego's world heading h is 0: the whole highway, the approach to the intersection). A point
-``(x forward, y left)`` [m] in the ego frame is on the road/vehicle channels at
-``row = 42 - 1.4 x'``, ``col = 42 - 1.4 y'`` with ``(x', y') = R(2 h) (x, y)``; the figure uses windows
-with a known heading (``heading_rad`` in the episode file) or, for files without it, highway
-windows (h = 0 up to lane changes).
+Bird's-eye-view geometry: :mod:`emts.envs.bev` (true ego frame, forward up, 1.4 px/m in every
+channel; :func:`emts.envs.bev.ego_to_pixel`).
 """
 
 from __future__ import annotations
@@ -34,20 +25,9 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-BEV_CENTER = 42.0
-BEV_PX_PER_M = 84.0 / 60.0  # road and vehicle channels (the ego-history channel: 84 / 30)
-HISTORY_PX_PER_M = 84.0 / 30.0
+from emts.envs.bev import ego_to_pixel
+
 COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
-
-
-def ego_to_pixel(xy: np.ndarray, world_heading: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-frame points ``[..., 2]`` (x forward, y left, metres) -> (row, col) pixels of the road and
-    vehicle channels of the 84x84 view, for an ego whose world heading is ``world_heading`` rad."""
-    xy = np.asarray(xy, dtype=np.float64)
-    c, s = np.cos(2 * world_heading), np.sin(2 * world_heading)
-    x = c * xy[..., 0] - s * xy[..., 1]
-    y = s * xy[..., 0] + c * xy[..., 1]
-    return BEV_CENTER - BEV_PX_PER_M * x, BEV_CENTER - BEV_PX_PER_M * y
 
 
 def bev_rgb(obs: np.ndarray) -> np.ndarray:
@@ -229,9 +209,7 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
 
     # -- decoded intentions on the bird's-eye view ---------------------------------------------
     rng = np.random.default_rng(seed)
-    moving = np.nonzero((speed > 2.0) & np.isfinite(heading))[0]
-    if len(moving) == 0:
-        moving = np.nonzero(speed > 2.0)[0]
+    moving = np.nonzero(speed > 2.0)[0]
     pick = rng.choice(moving if len(moving) >= n_bev else np.arange(M), size=min(n_bev, M), replace=False)
     cols = min(3, len(pick))
     rows = -(-len(pick) // cols)
@@ -242,10 +220,10 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
             v0 = torch.full((N,), float(speed[i]))
             _, states = dec.decode(torch.from_numpy(lat[i]).float(), v0)
             for n in range(N):
-                r, c = ego_to_pixel(np.concatenate([[[0.0, 0.0]], states[n, :, :2].numpy()]), np.nan_to_num(heading[i]))
+                r, c = ego_to_pixel(np.concatenate([[[0.0, 0.0]], states[n, :, :2].numpy()]))
                 ax.plot(c, r, "-o", ms=3, lw=2.0, alpha=0.85, color=COLORS[n % len(COLORS)], label=ens.names[n])
             true = rollout_np(initial_state(np.float64(speed[i])), acts[i].astype(np.float64))
-            r, c = ego_to_pixel(np.concatenate([[[0.0, 0.0]], true[:, :2]]), np.nan_to_num(heading[i]))
+            r, c = ego_to_pixel(np.concatenate([[[0.0, 0.0]], true[:, :2]]))
             ax.plot(c, r, "--", lw=1.2, color="white", label=f"{demo[i]} (actual)")
             ax.set_title(f"{episode[i]} t={int(steps[i])}  v={speed[i] * 3.6:.0f} km/h\ndemonstrator {demo[i]}", fontsize=7)
             ax.set_xlim(42 - 16, 42 + 16)  # zoom: 23 m across, 17 m ahead
@@ -256,7 +234,7 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
             ax.axis("off")
     axs[0][0].legend(fontsize=6, loc="lower left")
     fig.suptitle("decoded expert intentions (1 s, dots every 0.1 s) and the demonstrator's actual actions (dashed);\n"
-                 "ego at (42, 42) facing up, 1.4 px/m (white squares: ego history, drawn by MetaDrive at 2.8 px/m)", fontsize=8)
+                 "ego at (42, 42) facing up, 1.4 px/m (white squares: ego history)", fontsize=8)
     fig.tight_layout()
     with atomic_path(out / "bev_intentions.png") as tmp:
         fig.savefig(tmp, dpi=130, format="png")
