@@ -41,3 +41,33 @@ def test_evaluate_json_real_episode(tmp_path):
     assert saved["summary"]["env_steps"] == 20
     info = json.loads((tmp_path / "run_info.json").read_text())
     assert info["packages"]["metadrive-simulator"] == "0.4.3" and info["config"]["time_limit"] == 20
+
+
+def _subcommands():
+    """Every leaf command of the CLI, as argument lists (e.g. ["experts", "train"])."""
+    import argparse
+
+    from emts.cli import build_parser
+
+    def walk(parser, prefix):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield prefix
+            return
+        for name, sub in subs[0].choices.items():
+            yield from walk(sub, [*prefix, name])
+
+    return list(walk(build_parser(), []))
+
+
+def test_every_command_has_working_help(capsys):
+    """--help renders for every command (argparse formats help strings: a bare '%' breaks it)."""
+    from emts.cli import build_parser
+
+    commands = _subcommands()
+    assert len(commands) >= 10
+    for cmd in commands:
+        with pytest.raises(SystemExit) as exit_info:
+            build_parser().parse_args([*cmd, "--help"])
+        assert exit_info.value.code == 0, cmd
+        assert "usage:" in capsys.readouterr().out, cmd

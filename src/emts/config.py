@@ -241,7 +241,7 @@ def add_config_args(parser, cls: type, prefix: str = "", config_flag: bool = Tru
         if f.metadata.get("choices"):
             rng = f" {{{', '.join(map(str, f.metadata['choices']))}}}"
         group.add_argument(f"--{key}", dest=f"cfg::{key}", default=argparse.SUPPRESS, metavar="V",
-                           help=f"{f.metadata.get('help', '')}{rng} (default: {default})")
+                           help=f"{f.metadata.get('help', '')}{rng} (default: {default})".replace("%", "%%"))  # argparse formats help
 
 
 def overrides_from_args(args, prefix: str = "") -> list[str]:
