@@ -3,12 +3,12 @@
 # (resume an interrupted run with: emts train --resume runs/emts_highway)
 algo: emts
 scenario: highway
-env_steps: 150000
+env_steps: 100000
 seed: 0
 experts:
-  alpha: {start: 0.5, end: 0.1, decay_steps: 150000}
-  gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
-temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 40000}
+  alpha: {start: 0.5, end: 0.1, decay_steps: 100000}
+  gamma: {start: 0.5, end: 0.0, decay_steps: 100000}
+temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
 learner:
   replay_ratio: 16
   min_replay_decisions: 256
@@ -16,11 +16,11 @@ selfplay:
   workers: 4
   groups: 2
 eval:
-  every_env_steps: 15000
+  every_env_steps: 10000
   episodes: 8
   workers: 2
 checkpoint:
-  every_env_steps: 15000
+  every_env_steps: 10000
 log:
   every_decisions: 200
   export_curve: docs/curves/emts_highway

@@ -71,3 +71,40 @@ def test_shipped_scenario_configs_load():
     for f in files:
         cfg = from_dict(EnvConfig, read_yaml(f)["env"], "env.")
         assert cfg.scenario == f.stem
+
+
+def _train_configs():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    return sorted(p for p in root.rglob("*.yaml") if p.parent.name != "scenarios")
+
+
+@pytest.mark.parametrize("path", _train_configs(), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_shipped_training_configs_load(path):
+    """Every training config in configs/ parses and validates as `emts train --config` reads it."""
+    from types import SimpleNamespace
+
+    from emts.training.cli import load_train_config
+
+    cfg = load_train_config(SimpleNamespace(config_file=str(path)))
+    assert cfg.env_steps >= 1 and cfg.algo in path.read_text()
+
+
+def test_comparison_configs_share_the_budget_and_learning_compute():
+    """configs/compare/: one env-step budget, eval schedule and learner updates per env step."""
+    from types import SimpleNamespace
+
+    from emts.training.cli import load_train_config
+
+    cfgs = {p.stem: load_train_config(SimpleNamespace(config_file=str(p))) for p in _train_configs()
+            if p.parent.name == "compare"}
+    assert set(cfgs) == {"emts", "muzero", "smz-discrete", "smz-continuous", "efficient-imitate"}
+    steps_per_decision = {name: (10 if name == "emts" else 1) for name in cfgs}
+    updates_per_env_step = {n: c.learner.replay_ratio / c.learner.batch_size / steps_per_decision[n] for n, c in cfgs.items()}
+    assert len({round(v, 9) for v in updates_per_env_step.values()}) == 1, updates_per_env_step
+    for attr in ("env_steps", "seed"):
+        assert len({getattr(c, attr) for c in cfgs.values()}) == 1, attr
+    assert len({(c.eval.every_env_steps, c.eval.episodes) for c in cfgs.values()}) == 1
+    assert len({c.learner.min_replay_decisions * steps_per_decision[n] for n, c in cfgs.items()}) == 1
+    assert len({(c.search.num_simulations, c.search.num_samples) for c in cfgs.values()}) == 1
