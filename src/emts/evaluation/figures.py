@@ -131,12 +131,14 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
     for ax in axes.flat:
         for h, l in zip(*ax.get_legend_handles_labels()):
             by_label.setdefault(l.split(" (")[0], h)
-    fig.legend(list(by_label.values()), list(by_label.keys()), loc="lower center", ncol=len(by_label), frameon=False)
+    ncol = max(1, min(len(by_label), 2 * len(scenarios)))  # a narrow figure wraps the legend
+    rows = -(-len(by_label) // ncol)
+    fig.legend(list(by_label.values()), list(by_label.keys()), loc="lower center", ncol=ncol, frameon=False)
     if title:
-        fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+        fig.suptitle(title, fontsize=10 if len(scenarios) == 1 else 12)
+    fig.tight_layout(rect=(0, 0.035 + 0.035 * rows, 1, 1))
     with atomic_path(out_png) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
+        fig.savefig(tmp, dpi=120, format="png", bbox_inches="tight")  # never clip a long title
     plt.close(fig)
 
 
