@@ -301,3 +301,25 @@ def test_sigterm_writes_a_checkpoint_before_stopping(tmp_path):
     assert p.returncode == 130, err
     assert "writing a checkpoint" in err
     assert _latest_state(run)["counters"]["env_steps"] > 0  # beyond the step-0 checkpoint
+
+
+@pytest.mark.parametrize("n_envs, n_seeds", [(3, 4), (4, 6), (2, 2), (4, 3)])
+def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs, n_seeds):
+    """Envs whose episodes end on the same decision, with fewer seeds left than finished envs
+    (the case that once crashed `make run`'s final evaluation)."""
+    from types import SimpleNamespace
+
+    from emts.envs.toy import CountingEnv
+    from emts.training.actor import ActParams
+    from emts.training.evaluator import evaluate_greedy
+    from emts.training.selfplay import LocalEnvPool
+
+    class ConstantActor:
+        def plan(self, obs, speeds, params):
+            return SimpleNamespace(env_actions=np.zeros((len(obs), 2)))
+
+    pool = LocalEnvPool([lambda: CountingEnv(length=3) for _ in range(n_envs)])
+    seeds = list(range(100, 100 + n_seeds))
+    summary = evaluate_greedy(pool, ConstantActor(), seeds, ActParams())
+    assert summary["episodes"] == n_seeds
+    assert summary["success_rate"] == 1.0 and summary["mean_episode_steps"] == 3.0

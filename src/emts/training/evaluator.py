@@ -43,7 +43,7 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams)
                                 **{k: info.get(k, False) for k in ("success", "crash", "out_of_road", "timeout")},
                                 "route_completion": float(info.get("route_completion", 0.0))})
                 del active[i]
-                if queue:
+                if len(restart) < len(queue):  # several envs can finish at once with fewer seeds left
                     restart.append(i)
         if restart:
             start(restart)
