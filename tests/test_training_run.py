@@ -323,3 +323,32 @@ def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs
     summary = evaluate_greedy(pool, ConstantActor(), seeds, ActParams())
     assert summary["episodes"] == n_seeds
     assert summary["success_rate"] == 1.0 and summary["mean_episode_steps"] == 3.0
+
+
+@pytest.mark.parametrize("algo", ["muzero", "smz-discrete", "smz-continuous", "efficient-imitate"])
+def test_baseline_metadrive_highway_smoke_run(tmp_path, algo):
+    """Each baseline trains through the real `emts train` on MetaDrive's highway (tiny budget; the
+    imitation baseline on a one-episode demonstration set recorded here), and the run evaluates."""
+    run = tmp_path / algo
+    extra = []
+    if algo == "efficient-imitate":
+        demos = tmp_path / "demos"
+        r = run_cli("experts", "collect", "--expert", "expert-normal", "--scenario", "highway", "--episodes", "1",
+                    "--workers", "1", "--out", str(demos), "--env.time_limit", "20", timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        extra = ["--imitation.data", f"[{demos}]"]
+    r = run_cli("train", "--algo", algo, "--scenario", "highway", "--env-steps", "80", "--out", str(run),
+                "--selfplay.workers", "2", "--eval.episodes", "1", "--eval.workers", "1", "--env.time_limit", "20",
+                "--search.num_simulations", "8", "--learner.min_replay_decisions", "20", "--learner.batch_size", "8",
+                "--learner.replay_ratio", "2", "--log.progress", "false", *extra, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    st = _latest_state(run)
+    assert st["config"]["algo"] == algo
+    assert st["counters"]["env_steps"] >= 80 and st["counters"]["learner_steps"] > 0
+    rows = (run / "eval.csv").read_text().strip().splitlines()
+    assert len(rows) >= 3  # header, the untrained agent, the end of the run
+    r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--env.time_limit", "10",
+                "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 10
