@@ -10,7 +10,7 @@ experts:
   gamma: {start: 0.5, end: 0.0, decay_steps: 100000}
 temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
 learner:
-  replay_ratio: 16
+  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.13 s on one core)
   min_replay_decisions: 256
 selfplay:
   workers: 4
