@@ -1,6 +1,6 @@
 """The bird's-eye view in the true ego frame, at one scale in every channel.
 
-MetaDrive 0.4.3's ``TopDownMultiChannel`` has two geometry faults that matter to a learner:
+MetaDrive 0.4.3's ``TopDownMultiChannel`` has three geometry faults that matter to a learner:
 
 * the road and vehicle channels (0, 2-4) are rotated by ``90 + heading`` degrees on a canvas
   whose y axis already points up (``WorldSurface.pos2pix`` flips it), so the view comes out
@@ -27,10 +27,12 @@ PX_PER_M = VIEW_PX / VIEW_M
 CENTER_PX = VIEW_PX / 2.0
 
 
-def ego_to_pixel(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-frame points ``[..., 2]`` (x forward, y left, metres) -> (row, col) pixels of the view."""
+def ego_to_pixel(xy: np.ndarray, px_per_m: float = PX_PER_M, center_px: float = CENTER_PX
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame points ``[..., 2]`` (x forward, y left, metres) -> (row, col) pixels of the view
+    (defaults: the scenarios' 84 px over 60 m)."""
     xy = np.asarray(xy, dtype=np.float64)
-    return CENTER_PX - PX_PER_M * xy[..., 0], CENTER_PX - PX_PER_M * xy[..., 1]
+    return center_px - px_per_m * xy[..., 0], center_px - px_per_m * xy[..., 1]
 
 
 def world_to_ego(points: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
@@ -66,7 +68,7 @@ def _classes():
                 self.sub_observations[key] = fixed
 
     class EgoFrameTopDown(TopDownMultiChannel):
-        """MetaDrive's multi-channel view with the rotation and the history scale fixed."""
+        """MetaDrive's multi-channel view with the window rotation fixed and the history redrawn."""
 
         def draw_scene(self):
             ret = super().draw_scene()
@@ -76,7 +78,8 @@ def _classes():
             self.canvas_past_pos.fill((0, 0, 0))
             idx = self._get_stack_indices(len(self.stack_past_pos))
             past = world_to_ego(np.array([self.stack_past_pos[i] for i in idx], dtype=np.float64), pos, heading)
-            rows, cols = ego_to_pixel(past)
+            # the road and vehicle windows show 2 * max_distance metres across
+            rows, cols = ego_to_pixel(past, self.resolution[0] / (2.0 * self.max_distance), self.resolution[0] / 2.0)
             for r, c in zip(np.rint(rows).astype(int), np.rint(cols).astype(int)):
                 if 0 <= r < self.resolution[1] and 0 <= c < self.resolution[0]:
                     self.canvas_past_pos.fill((255, 255, 255), ((int(c), int(r)), (1, 1)))  # surface is [x=col, y=row]

@@ -49,17 +49,13 @@ def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, str
     from emts.experts.dataset import DemoDataset
     from emts.experts.train import episode_windows, is_validation
 
-    obs, speed, acts, expert, episode, steps, heading = [], [], [], [], [], [], []
+    obs, speed, acts, expert, episode, steps = [], [], [], [], [], []
     for d in dirs:
         ds = DemoDataset.open(d)
         seeds = [s for s in ds.seeds if is_validation(ds.scenario, s, val_share)] or ds.seeds[-1:]
         for s in seeds[:episodes_per_dataset]:
             ep = ds.load(s)
             o, v, a, t = episode_windows(ep, T, stride)
-            if "heading_rad" in ep:
-                heading.append(ep["heading_rad"][t].astype(np.float64))
-            else:  # files without headings: known (0) on the highway only
-                heading.append(np.where(ds.scenario == "highway", 0.0, np.nan) * np.ones(len(t)))
             obs.append(o)
             speed.append(v)
             acts.append(a)
@@ -67,7 +63,7 @@ def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, str
             episode += [f"{ds.scenario}:{s}"] * len(t)
             steps.append(t)
     return (np.concatenate(obs), np.concatenate(speed).astype(np.float32), np.concatenate(acts).astype(np.float32),
-            np.array(expert), np.array(episode), np.concatenate(steps), np.concatenate(heading))
+            np.array(expert), np.array(episode), np.concatenate(steps))
 
 
 def _project(z: np.ndarray) -> tuple[np.ndarray, list[str]]:
@@ -150,7 +146,7 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     out.mkdir(parents=True, exist_ok=True)
     ens = ExpertEnsemble.load(encoders) if encoders else ExpertEnsemble.load_default()
     dec = resolve_decoder(decoder_path)
-    obs, speed, acts, demo, episode, steps, heading = _heldout_windows(dirs, dec.horizon, episodes_per_dataset)
+    obs, speed, acts, demo, episode, steps = _heldout_windows(dirs, dec.horizon, episodes_per_dataset)
     lat = torch.cat([ens.latents(torch.from_numpy(obs[i:i + 256]), torch.from_numpy(speed[i:i + 256]))
                      for i in range(0, len(obs), 256)]).numpy()  # [M, N, d]
     M, N, d = lat.shape
