@@ -61,8 +61,10 @@ def _emts(alpha=0.5, gamma=0.5):
     return adapter, net, experts, RootParams(alpha, gamma)
 
 
-def test_emts_root_children_sources_prior_and_expert_density():
+@pytest.mark.parametrize("space, expert_children", [("latent", False), ("pre_squash", True), ("pre_squash", False)])
+def test_emts_root_children_sources_prior_and_expert_density(space, expert_children):
     adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
+    params = params._replace(density_space=space, expert_children=expert_children, prior_correction="sampled_muzero")
     obs = torch.zeros(64, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
@@ -70,9 +72,15 @@ def test_emts_root_children_sources_prior_and_expert_density():
         z = torch.from_numpy(kids.actions)
         log_f = net.policy_log_prob(out.policy, z).double().numpy()
         log_e = experts.log_density(z, experts.latents(obs)).double().numpy()
+    if space == "pre_squash":  # densities of u = atanh(z): the box density times prod (1 - z^2)
+        jac = np.log1p(-kids.actions.astype(np.float64) ** 2).sum(-1)
+        log_f, log_e = log_f + jac, log_e + jac[:, None]
     assert kids.actions.shape == (64, 20, 3) and np.abs(kids.actions).max() < 1
-    share = (kids.source >= 0).mean()
-    assert 0.4 < share < 0.6  # alpha = 0.5 of the children come from the experts
+    sampled = kids.source[:, 2:]
+    assert 0.4 < (sampled >= 0).mean() < 0.6  # alpha = 0.5 of the sampled children come from the experts
+    if expert_children:  # children 0 and 1 are the two experts' latents themselves
+        np.testing.assert_allclose(kids.actions[:, :2], np.broadcast_to(kids.expert_latents[:1], (64, 2, 3)), atol=1e-6)
+        np.testing.assert_array_equal(kids.source[:, :2], np.broadcast_to([0, 1], (64, 2)))
     np.testing.assert_allclose(kids.prior_logits, root_prior(log_f, log_e, params), rtol=1e-6)
     # p_ME with uniform weights m_n = 1/2
     np.testing.assert_allclose(kids.log_p_me, np.logaddexp(log_e[:, 0], log_e[:, 1]) - math.log(2), rtol=1e-5)
@@ -80,7 +88,51 @@ def test_emts_root_children_sources_prior_and_expert_density():
     for alpha, want in ((0.0, False), (1.0, True)):
         with torch.inference_mode():
             k2 = adapter.root_children(net, out, obs, torch.zeros(64), 20, torch.Generator(), np.random.default_rng(1), params._replace(alpha=alpha))
-        assert ((k2.source >= 0).all() if want else (k2.source == -1).all())
+        assert ((k2.source[:, 2:] >= 0).all() if want else (k2.source[:, 2:] == -1).all())
+
+
+def test_squash_log_jacobian_turns_the_network_box_density_into_its_pre_squash_mixture():
+    from emts.training.adapters import squash_log_jacobian
+
+    torch.manual_seed(3)
+    net = MuZeroNet(NetworkConfig(**{**TOY_NETWORK, "action_kind": "continuous", "action_dim": 3, "squash": True}))
+    with torch.inference_mode():
+        policy = net.initial_inference(torch.randint(0, 255, (2, 1, 8, 8), dtype=torch.uint8)).policy
+        z, _ = net.sample_children(policy, 50, torch.Generator().manual_seed(0))
+        log_box = net.policy_log_prob(policy, z).double().numpy()
+    from emts.networks.distributions import split_mixture_params
+
+    logits, mean, log_std = split_mixture_params(policy.double(), net.config.num_components, 3)
+    mix = torch.distributions.MixtureSameFamily(
+        torch.distributions.Categorical(logits=logits),
+        torch.distributions.Independent(torch.distributions.Normal(mean, log_std.exp()), 1))
+    u = torch.atanh(z.double()).transpose(0, 1)  # [K, B, d]
+    want = mix.log_prob(u).transpose(0, 1).numpy()
+    np.testing.assert_allclose(log_box + squash_log_jacobian(z.numpy()), want, rtol=1e-4, atol=1e-4)
+
+
+def test_pre_squash_prior_peaks_at_the_expert_latent_not_at_the_box_edge():
+    # one expert with a wide pre-squash spread (1.0 > 1/sqrt(2)): on the box its density peaks at the edges
+    from emts.experts.encoder import squashed_log_density
+    from emts.training.adapters import squash_log_jacobian
+
+    z = torch.tensor([[0.0], [0.5], [0.99]])
+    box = squashed_log_density(z, torch.zeros(1), torch.ones(1)).numpy()
+    assert box[2] > box[0]  # the box density favours the extreme skill
+    u_space = box + squash_log_jacobian(z.numpy())
+    assert u_space.argmax() == 0 and u_space[0] > u_space[1] > u_space[2]
+
+
+def test_emts_default_root_prior_ranks_an_expert_latent_first():
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=1.0)
+    params = params._replace(expert_children=True)
+    obs = torch.zeros(16, 1, 8, 8, dtype=torch.uint8)
+    with torch.inference_mode():
+        out = net.initial_inference(obs)
+        kids = adapter.root_children(net, out, obs, torch.zeros(16), 20, torch.Generator().manual_seed(0),
+                                     np.random.default_rng(0), params)
+    # gamma = 1: P_adj = max_n pi_n, whose largest values are the experts' own peaks (children 0, 1)
+    assert set(np.argmax(kids.prior_logits, 1)) <= {0, 1}
 
 
 def test_box_gaussian_expert_density_is_normalised_and_matches_samples():

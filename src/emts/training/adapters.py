@@ -42,6 +42,16 @@ from emts.search import (
 )
 
 DISCRETE_LEVELS = np.linspace(-1.0, 1.0, 7)
+_LATENT_EDGE = 1.0 - 1e-6  # keep z inside the open box, where atanh and every density are finite
+
+
+def squash_log_jacobian(z: np.ndarray) -> np.ndarray:
+    """``sum_d log(1 - z_d^2)`` of latents ``z [..., d]`` in (-1, 1)^d -> ``[...]`` (float64).
+
+    ``log p_u(atanh z) = log p_z(z) + squash_log_jacobian(z)`` for any density p_z on the box.
+    """
+    z = np.clip(np.asarray(z, dtype=np.float64), -_LATENT_EDGE, _LATENT_EDGE)
+    return np.log1p(-z * z).sum(-1)
 
 
 class RootParams(NamedTuple):
@@ -52,6 +62,8 @@ class RootParams(NamedTuple):
     prior_correction: str = "sampled_muzero"  # "sampled_muzero" | "none"
     normalize_terms: bool = False
     expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
+    density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
+    expert_children: bool = False  # the first N root children are the experts' latents themselves
 
 
 class RootChildren(NamedTuple):
@@ -148,15 +160,34 @@ class LatentSkillAdapter(_ContinuousAdapter):
         return dataclasses.replace(base, action_kind="continuous", action_dim=self.action_width, squash=True)
 
     def root_children(self, net, out, obs, speeds, k, gen, rng, params):
-        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``; prior from ``P_adj`` (see ``root_prior``)."""
+        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``; prior from ``P_adj`` (see ``root_prior``).
+
+        ``params.expert_children``: the first min(N, K) children are the N experts' latents
+        themselves (the authors' code), so the search always sees each expert's proposal.
+        ``params.density_space="pre_squash"``: every density (f, pi_n, hence P_adj, beta and
+        p_ME) is taken of ``u = atanh(z)``, i.e. the box density times ``prod_d (1 - z_d^2)``.
+        Why: a tanh-squashed density on the box peaks at the box edges once its pre-squash
+        spread exceeds 1/sqrt(2) (the shipped encoders' spreads are 0.4-1.0), so the box
+        density favours extreme skills over the expert's intention; the pre-squash density
+        peaks at it. Ratios such as ``P_adj / beta`` are the same in both spaces.
+        """
         latents = self.experts.latents(obs, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
         z, source = emts_root_sampling_mixture(net_z.numpy(), exp_z.numpy(), params.alpha, rng)
         z = np.ascontiguousarray(z, dtype=np.float32)
+        if params.expert_children:
+            n = min(int(latents.shape[1]), k)
+            z[:, :n] = np.clip(latents[:, :n].numpy(), -_LATENT_EDGE, _LATENT_EDGE)
+            source = source.copy()
+            source[:, :n] = np.arange(n)
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
+        if params.density_space == "pre_squash":
+            log_jac = squash_log_jacobian(z)  # [B, K]
+            log_f = log_f + log_jac
+            log_e = log_e + log_jac[:, None, :]
         logits = root_prior(log_f, log_e, params)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)

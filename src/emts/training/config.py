@@ -71,10 +71,18 @@ class ExpertConfig:
     alpha: ExpertMixSchedule = section(ExpertMixSchedule, "root sampling mixture weight alpha")
     gamma: PriorBoostSchedule = section(PriorBoostSchedule, "root prior boost gamma")
     prior_correction: str = param(
-        "sampled_muzero",
-        "root prior over the K samples: sampled_muzero = P_adj * (1/K) / beta with beta the sampling mixture "
-        "(Sampled MuZero's beta_hat/beta correction); none = P_adj as is (over-weights densely sampled regions)",
+        "none",
+        "root prior over the K samples: none = P_adj as is (paper eq. 4); sampled_muzero = P_adj * (1/K) / beta with "
+        "beta the sampling mixture (Sampled MuZero's beta_hat/beta correction; it cancels most of the expert boost)",
         choices=("sampled_muzero", "none"))
+    density_space: str = param(
+        "pre_squash",
+        "space of the densities in P_adj, beta and p_ME: pre_squash = of atanh(z) (peaks at the expert's latent); "
+        "latent = on the box (a wide squashed density peaks at the box edges)",
+        choices=("pre_squash", "latent"))
+    expert_children: bool = param(False, "the first N root children are the N experts' latents themselves "
+                                  "(authors' code), the other K - N are sampled (off: on the toy task it locks the "
+                                  "search onto the experts and learning collapses; docs/training.md)")
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
     weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
@@ -153,7 +161,9 @@ class ToyConfig:
     goal_m: float = param(40.0, "route length in metres", low=5.0, high=1000.0)
     half_width_m: float = param(3.0, "road half width (|y| beyond it is out of road)", low=0.5, high=20.0)
     time_limit: int = param(100, "steps of 0.1 s before a timeout", low=10, high=100000)
-    expert_noise: float = param(0.15, "latent noise added to the stand-in experts' good policy (per expert, scaled)", low=0.0, high=2.0)
+    expert_noise: float = param(0.25, "latent noise added to the stand-in experts' good policy (per expert, scaled; "
+                                "at 0.25 the untrained expert-guided search succeeds in about a third of the episodes)",
+                                low=0.0, high=2.0)
 
 
 @dataclass(frozen=True)
