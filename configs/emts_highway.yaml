@@ -1,9 +1,9 @@
-# The longer highway run behind docs/curves/emts_highway.{csv,png} (about an hour on 2 cores):
+# The longer highway run behind docs/curves/emts_highway.{csv,png} (about 70 min on 2 cores):
 #   nice -n 10 emts train --config configs/emts_highway.yaml --out runs/emts_highway
 # (resume an interrupted run with: emts train --resume runs/emts_highway)
 algo: emts
 scenario: highway
-env_steps: 100000
+env_steps: 150000
 seed: 0
 experts:
   alpha: {start: 0.5, end: 0.1, decay_steps: 100000}
@@ -17,7 +17,7 @@ selfplay:
   groups: 2
 eval:
   every_env_steps: 10000
-  episodes: 8
+  episodes: 24
   workers: 2
 checkpoint:
   every_env_steps: 10000
