@@ -78,7 +78,8 @@ def cmd_eval(args) -> int:
 
     import torch
 
-    torch.set_num_threads(args.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(args.threads)
     ens = load_encoder(args.path)
     meta = ens.metadata[0]
     tc = meta.get("train_config", {})

@@ -30,7 +30,8 @@ class EncoderAgent:
         p = Path(path)
         if not p.exists() and str(path) in DEFAULT_EXPERTS:
             p = default_checkpoint(str(path))
-        torch.set_num_threads(1)
+        from emts.utils.torchsetup import setup_torch
+        setup_torch(1)
         ens = load_encoder(p)
         dec = resolve_decoder(decoder_path)
         want = ens.metadata[0].get("decoder_sha")

@@ -141,7 +141,8 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     from emts.motion.bicycle import initial_state, rollout_np
     from emts.utils.io import atomic_path, atomic_write_json
 
-    torch.set_num_threads(1)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ens = ExpertEnsemble.load(encoders) if encoders else ExpertEnsemble.load_default()

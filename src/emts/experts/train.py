@@ -237,7 +237,8 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
     from emts.experts.encoder import EncoderBank
     from emts.utils.io import atomic_path
 
-    torch.set_num_threads(cfg.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(cfg.threads)
     torch.manual_seed(cfg.seed)
     decoder = _freeze(decoder)
     bank = EncoderBank(1, decoder.latent_dim, cfg.hidden, cfg.dropout)
@@ -304,7 +305,8 @@ def run_training(dirs: Sequence[str], out: str | Path, cfg: EncoderTrainConfig, 
     from emts.experts.encoder import save_encoder
     from emts.utils.io import atomic_write_json
 
-    torch.set_num_threads(cfg.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(cfg.threads)
     decoder = resolve_decoder(decoder_path)
     before = decoder_sha(decoder)
     train, val, info = load_windows(dirs, decoder.horizon, cfg, progress)

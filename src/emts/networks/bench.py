@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frame-stack", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="fewer calls (for smoke tests)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), inference_mode")
     configs = {
         "continuous (EMTS: M=3 tanh mixture over z in (-1,1)^3)": NetworkConfig(frame_stack=args.frame_stack),

@@ -144,7 +144,8 @@ def bench_decode(model_or_decoder, n: int = 1000, repeats: int = 20, threads: in
     """Time ``decode`` of ``n`` latents to actions + states (median over ``repeats``)."""
     import torch
 
-    torch.set_num_threads(threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(threads)
     dec = getattr(model_or_decoder, "decoder", model_or_decoder)
     z = latent_samples(dec.latent_dim, n)
     v0 = torch.linspace(0.0, 22.0, n)

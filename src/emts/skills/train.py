@@ -75,7 +75,8 @@ def train(cfg: SkillTrainConfig, library, out_dir: str | Path | None = None, pro
 
     if library.T != cfg.model.T:
         raise UserError(f"the library has T={library.T} steps but model.T={cfg.model.T}; rebuild the library or set --model.T {library.T}")
-    torch.set_num_threads(cfg.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(cfg.threads)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     train_lib, test_lib = library.split(cfg.test_share, cfg.split_seed) if cfg.test_share > 0 else (library, None)

@@ -77,7 +77,8 @@ def load_trained_agent(path: str | Path) -> TrainedAgent:
     from emts.training.actor import ActParams, Actor, search_settings
     from emts.training.config import TrainConfig
 
-    torch.set_num_threads(1)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(1)
     ckpt = _checkpoint_dir(Path(path))
     try:
         state = json.loads((ckpt / "state.json").read_text())

@@ -27,7 +27,8 @@ def bench_plan(cfg, batch: int, repeats: int = 50, warmup: int = 5, checkpoint: 
     from emts.training import build
     from emts.training.actor import ActParams, Actor, search_settings
 
-    torch.set_num_threads(cfg.threads)
+    from emts.utils.torchsetup import setup_torch
+    setup_torch(cfg.threads)
     parts = build.build_parts(cfg)
     net = build.new_network(cfg, parts, cfg.seed)
     if checkpoint:
@@ -128,7 +129,8 @@ class _SelfPlaySegments:
         from emts.training.replay import ReplayBuffer
         from emts.training.selfplay import Collector
 
-        torch.set_num_threads(cfg.threads)
+        from emts.utils.torchsetup import setup_torch
+        setup_torch(cfg.threads)
         parts = build.build_parts(cfg)
         net = build.new_network(cfg, parts, cfg.seed).eval()
         settings = search_settings(cfg, parts.adapter)

@@ -86,7 +86,8 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path, state: dict | None = None, ckpt_path: Path | None = None):
         self.cfg = cfg
         self.run_dir = Path(run_dir)
-        torch.set_num_threads(cfg.threads)
+        from emts.utils.torchsetup import setup_torch
+        setup_torch(cfg.threads)
         self.parts = build.build_parts(cfg)
         self.adapter = self.parts.adapter
         self.settings = search_settings(cfg, self.adapter)
