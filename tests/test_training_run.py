@@ -209,6 +209,30 @@ def test_metadrive_highway_smoke_run(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
     assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 20
+    # the same run with its search changed for the evaluation only
+    r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--env.time_limit", "20",
+                "--agent", "search.num_simulations=1", "--agent", "experts.prior_correction=sampled_muzero", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["agent_overrides"] == ["search.num_simulations=1", "experts.prior_correction=sampled_muzero"]
+    from emts.training.agent import load_trained_agent
+
+    agent = load_trained_agent(run, {"search": {"num_simulations": 3}, "experts": {"expert_children": True}})
+    assert agent.actor.settings.num_simulations == 3
+    assert load_trained_agent(run).actor.settings.num_simulations == 20
+    r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--agent", "search.bogus=1")
+    assert r.returncode != 0 and "search.bogus" in one_line_error(r.stderr)
+
+
+@pytest.mark.parametrize("item, needle", [("nums=1", "SECTION.KEY=VALUE"), ("learner.lr=1", "SECTION.KEY=VALUE"),
+                                          ("search.num_simulations", "SECTION.KEY=VALUE")])
+def test_agent_override_items_are_checked(item, needle):
+    from emts.errors import UserError
+    from emts.training.agent import parse_agent_overrides
+
+    assert parse_agent_overrides(["search.num_simulations=4", "experts.density_space=latent"]) == {
+        "search": {"num_simulations": 4}, "experts": {"density_space": "latent"}}
+    with pytest.raises(UserError, match=needle):
+        parse_agent_overrides([item])
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -16,7 +16,10 @@ from emts.errors import UserError
 from emts.experts.drivers import BUILTIN_DRIVERS, make_driver
 
 
-def make_agent(spec: str):
+def make_agent(spec: str, agent_overrides: tuple[str, ...] = ()):
+    """A policy from its spec; ``agent_overrides`` (``SECTION.KEY=VALUE``) apply to trained runs only."""
+    if agent_overrides and (spec in BUILTIN_DRIVERS or spec.startswith("encoder:")):
+        raise UserError("--agent overrides apply to trained runs only, not to built-in drivers or encoders")
     if spec in BUILTIN_DRIVERS:
         return make_driver(spec)
     if spec.startswith("encoder:"):
@@ -31,6 +34,8 @@ def make_agent(spec: str):
             from emts.training.agent import load_trained_agent
         except ImportError:
             raise UserError(f"{spec} looks like a checkpoint, but trained agents are not available in this build") from None
-        return load_trained_agent(path)
+        from emts.training.agent import parse_agent_overrides
+
+        return load_trained_agent(path, parse_agent_overrides(agent_overrides))
     raise UserError(f"unknown policy {spec!r}: use a built-in driver ({', '.join(BUILTIN_DRIVERS)}), "
                     "encoder:PATH, or an existing run directory / checkpoint")

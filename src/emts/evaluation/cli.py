@@ -38,7 +38,8 @@ def cmd_evaluate(args) -> int:
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
     cfg = load_env_config(args, args.scenario)
-    summary, results = evaluate(EvalRequest(cfg, args.policy, args.episodes, args.seed, args.workers))
+    summary, results = evaluate(EvalRequest(cfg, args.policy, args.episodes, args.seed, args.workers,
+                                            tuple(args.agent or ())))
     if args.out:
         from emts.utils.run_info import write_run_info
 
@@ -100,6 +101,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--out", default=None, help="directory for evaluation.json and run_info.json")
+    p.add_argument("--agent", action="append", metavar="SECTION.KEY=VALUE",
+                   help="change a trained run's search or expert setting for this evaluation, e.g. "
+                        "search.num_simulations=1 or experts.prior_correction=sampled_muzero (repeatable)")
     _add_env_flags(p)
     p.set_defaults(func=cmd_evaluate)
 

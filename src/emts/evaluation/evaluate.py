@@ -51,15 +51,16 @@ def run_episode(env, agent, seed: int) -> EpisodeResult:
                          info["out_of_road"], info["timeout"], ret, steps, decisions, speed_sum / max(steps, 1))
 
 
-_WORKER_AGENTS: dict[str, Any] = {}
+_WORKER_AGENTS: dict[tuple, Any] = {}
 
 
-def _episode_in_worker(env, policy_spec: str, seed: int) -> EpisodeResult:
+def _episode_in_worker(env, policy_spec: str, seed: int, agent_overrides: tuple[str, ...] = ()) -> EpisodeResult:
     from emts.evaluation.agents import make_agent
 
-    agent = _WORKER_AGENTS.get(policy_spec)
+    key = (policy_spec, tuple(agent_overrides))
+    agent = _WORKER_AGENTS.get(key)
     if agent is None:
-        agent = _WORKER_AGENTS[policy_spec] = make_agent(policy_spec)
+        agent = _WORKER_AGENTS[key] = make_agent(policy_spec, tuple(agent_overrides))
     return run_episode(env, agent, seed)
 
 
@@ -103,6 +104,7 @@ class EvalRequest:
     episodes: int
     seed: int = 0
     workers: int = 1
+    agent_overrides: tuple[str, ...] = ()  # SECTION.KEY=VALUE for trained runs (emts evaluate --agent)
 
 
 def evaluate(req: EvalRequest, progress: bool = True) -> tuple[dict[str, Any], list[EpisodeResult]]:
@@ -111,7 +113,7 @@ def evaluate(req: EvalRequest, progress: bool = True) -> tuple[dict[str, Any], l
     from emts.evaluation.agents import make_agent
 
     seeds = eval_seeds(req.env, req.episodes, req.seed)
-    agent = make_agent(req.policy)  # fail fast on a bad spec, in this process
+    agent = make_agent(req.policy, req.agent_overrides)  # fail fast on a bad spec, in this process
     results: list[EpisodeResult] = []
     bar = tqdm(total=len(seeds), desc=f"{req.policy} on {req.env.scenario}", unit="ep", disable=not progress,
                dynamic_ncols=True)
@@ -134,7 +136,7 @@ def evaluate(req: EvalRequest, progress: bool = True) -> tuple[dict[str, Any], l
         from emts.envs.vector import ProcessVectorEnv
 
         with ProcessVectorEnv(partial(make_env, req.env.scenario, req.env), min(req.workers, len(seeds))) as venv:
-            for _, ok, res in venv.map_unordered(_episode_in_worker, [(req.policy, s) for s in seeds]):
+            for _, ok, res in venv.map_unordered(_episode_in_worker, [(req.policy, s, req.agent_overrides) for s in seeds]):
                 if ok:
                     results.append(res)
                 bar.update(1)
@@ -144,6 +146,8 @@ def evaluate(req: EvalRequest, progress: bool = True) -> tuple[dict[str, Any], l
     results.sort(key=lambda r: r.seed)
     summary = summarize(results, time.perf_counter() - t0)
     summary.update(scenario=req.env.scenario, policy=req.policy, seed=req.seed, workers=req.workers)
+    if req.agent_overrides:
+        summary["agent_overrides"] = list(req.agent_overrides)
     if req.workers > 1:
         summary["worker_failures"] = failures
     return summary, results

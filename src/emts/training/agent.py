@@ -68,7 +68,38 @@ class TrainedAgent:
         return plan.env_actions[0]
 
 
-def load_trained_agent(path: str | Path) -> TrainedAgent:
+AGENT_OVERRIDE_SECTIONS = ("search", "experts")
+
+
+def parse_agent_overrides(items) -> dict:
+    """``["search.num_simulations=1", "experts.prior_correction=sampled_muzero"]`` -> nested dict.
+
+    Only the acting settings (the ``search`` and ``experts`` sections of the run's TrainConfig)
+    can change; values are YAML scalars. Raises UserError on a malformed item.
+    """
+    import yaml
+
+    out: dict = {}
+    for item in items or ():
+        key, sep, raw = str(item).partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) < 2 or parts[0] not in AGENT_OVERRIDE_SECTIONS or not all(parts):
+            raise UserError(f"--agent {item!r}: expected SECTION.KEY=VALUE with SECTION one of "
+                            f"{', '.join(AGENT_OVERRIDE_SECTIONS)} (e.g. search.num_simulations=1)")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise UserError(f"--agent {item!r}: the value is not a YAML scalar") from None
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def load_trained_agent(path: str | Path, overrides: dict | None = None) -> TrainedAgent:
+    """The trained agent of a run or checkpoint; ``overrides`` (see ``parse_agent_overrides``)
+    change its search or expert settings, e.g. to ask what the search adds over its prior."""
     import torch
 
     from emts.config import from_dict
@@ -85,6 +116,11 @@ def load_trained_agent(path: str | Path) -> TrainedAgent:
     except (OSError, ValueError):
         raise UserError(f"checkpoint state {ckpt / 'state.json'} is missing or corrupt") from None
     cfg = from_dict(TrainConfig, state["config"])
+    if overrides:
+        from emts.config import to_dict
+        from emts.training.presets import merge
+
+        cfg = from_dict(TrainConfig, merge(to_dict(cfg), overrides))
     parts = build.build_parts(cfg)
     net = MuZeroNet.load(ckpt / "model.safetensors", expected=parts.network_config).eval()
     actor = Actor(net, parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
