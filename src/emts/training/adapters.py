@@ -59,7 +59,7 @@ class RootParams(NamedTuple):
 
     alpha: float = 0.0  # root sampling mixture weight of the experts
     gamma: float = 0.0  # prior boost weight of max_n pi_n
-    prior_correction: str = "sampled_muzero"  # "sampled_muzero" | "none"
+    prior_correction: str = "none"  # "none" (paper eq. 4) | "sampled_muzero"
     normalize_terms: bool = False
     expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME

@@ -100,15 +100,13 @@ def parse_agent_overrides(items) -> dict:
 def load_trained_agent(path: str | Path, overrides: dict | None = None) -> TrainedAgent:
     """The trained agent of a run or checkpoint; ``overrides`` (see ``parse_agent_overrides``)
     change its search or expert settings, e.g. to ask what the search adds over its prior."""
-    import torch
-
     from emts.config import from_dict
     from emts.networks.muzero import MuZeroNet
     from emts.training import build
     from emts.training.actor import ActParams, Actor, search_settings
     from emts.training.config import TrainConfig
-
     from emts.utils.torchsetup import setup_torch
+
     setup_torch(1)
     ckpt = _checkpoint_dir(Path(path))
     try:

@@ -122,14 +122,12 @@ class _SelfPlaySegments:
     """Self-play collection (no learning) over N env workers; ``rate(steps)`` times one segment."""
 
     def __init__(self, cfg):
-        import torch
-
         from emts.training import build
         from emts.training.actor import ActParams, Actor, search_settings
         from emts.training.replay import ReplayBuffer
         from emts.training.selfplay import Collector
-
         from emts.utils.torchsetup import setup_torch
+
         setup_torch(cfg.threads)
         parts = build.build_parts(cfg)
         net = build.new_network(cfg, parts, cfg.seed).eval()
