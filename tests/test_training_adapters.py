@@ -64,7 +64,7 @@ def _emts(alpha=0.5, gamma=0.5):
 @pytest.mark.parametrize("space, expert_children", [("latent", False), ("pre_squash", True), ("pre_squash", False)])
 def test_emts_root_children_sources_prior_and_expert_density(space, expert_children):
     adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
-    params = params._replace(density_space=space, expert_children=expert_children, prior_correction="sampled_muzero")
+    params = params._replace(density_space=space, expert_children=expert_children)
     obs = torch.zeros(64, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
@@ -91,8 +91,9 @@ def test_emts_root_children_sources_prior_and_expert_density(space, expert_child
         assert ((k2.source[:, 2:] >= 0).all() if want else (k2.source[:, 2:] == -1).all())
 
 
-def test_squash_log_jacobian_turns_the_network_box_density_into_its_pre_squash_mixture():
-    from emts.training.adapters import squash_log_jacobian
+def test_tanh_log_det_turns_the_network_box_density_into_its_pre_squash_mixture():
+    # the adapter's pre-squash densities: log p_u(atanh z) = log p_z(z) + tanh_log_det(atanh z)
+    from emts.networks.distributions import safe_atanh, split_mixture_params, tanh_log_det
 
     torch.manual_seed(3)
     net = MuZeroNet(NetworkConfig(**{**TOY_NETWORK, "action_kind": "continuous", "action_dim": 3, "squash": True}))
@@ -100,39 +101,57 @@ def test_squash_log_jacobian_turns_the_network_box_density_into_its_pre_squash_m
         policy = net.initial_inference(torch.randint(0, 255, (2, 1, 8, 8), dtype=torch.uint8)).policy
         z, _ = net.sample_children(policy, 50, torch.Generator().manual_seed(0))
         log_box = net.policy_log_prob(policy, z).double().numpy()
-    from emts.networks.distributions import split_mixture_params
-
     logits, mean, log_std = split_mixture_params(policy.double(), net.config.num_components, 3)
     mix = torch.distributions.MixtureSameFamily(
         torch.distributions.Categorical(logits=logits),
         torch.distributions.Independent(torch.distributions.Normal(mean, log_std.exp()), 1))
     u = torch.atanh(z.double()).transpose(0, 1)  # [K, B, d]
     want = mix.log_prob(u).transpose(0, 1).numpy()
-    np.testing.assert_allclose(log_box + squash_log_jacobian(z.numpy()), want, rtol=1e-4, atol=1e-4)
+    log_u = log_box + tanh_log_det(safe_atanh(z.double())).numpy()
+    np.testing.assert_allclose(log_u, want, rtol=1e-4, atol=1e-4)
 
 
-def test_pre_squash_prior_peaks_at_the_expert_latent_not_at_the_box_edge():
-    # one expert with a wide pre-squash spread (1.0 > 1/sqrt(2)): on the box its density peaks at the edges
-    from emts.experts.encoder import squashed_log_density
-    from emts.training.adapters import squash_log_jacobian
+class WideSquashedExperts:
+    """Two experts with the shipped encoders' density family and a wide spread (1.0 > 1/sqrt(2)):
+    on the box their densities peak at the box edges, not at their latents."""
 
-    z = torch.tensor([[0.0], [0.5], [0.99]])
-    box = squashed_log_density(z, torch.zeros(1), torch.ones(1)).numpy()
-    assert box[2] > box[0]  # the box density favours the extreme skill
-    u_space = box + squash_log_jacobian(z.numpy())
-    assert u_space.argmax() == 0 and u_space[0] > u_space[1] > u_space[2]
+    num_experts, latent_dim = 2, 3
+
+    def __init__(self):
+        self._l = torch.tensor([[0.3, 0.0, 0.0], [-0.2, 0.2, 0.0]])
+        self.sigma = torch.ones(2, 3)
+
+    def latents(self, obs, speed=None):
+        return self._l.expand(obs.shape[0], -1, -1).clone()
+
+    def log_density(self, z, latents):
+        from emts.experts.encoder import squashed_log_density
+
+        return squashed_log_density(z[:, None], latents[:, :, None], self.sigma[None, :, None])
+
+    def sample(self, latents, n, generator=None):
+        eps = torch.randn((*latents.shape[:2], n, latents.shape[2]), generator=generator)
+        return torch.tanh(torch.atanh(latents)[:, :, None] + eps * self.sigma[None, :, None]).clamp(-0.999, 0.999)
 
 
-def test_emts_default_root_prior_ranks_an_expert_latent_first():
-    adapter, net, experts, params = _emts(alpha=0.5, gamma=1.0)
-    params = params._replace(expert_children=True)
-    obs = torch.zeros(16, 1, 8, 8, dtype=torch.uint8)
+@pytest.mark.parametrize("space, expert_first", [("pre_squash", True), ("latent", False)])
+def test_expert_boost_ranks_the_expert_latent_first_only_in_pre_squash_space(space, expert_first):
+    experts = WideSquashedExperts()
+    adapter = make_adapter("emts", RampControlDecoder(), experts)
+    torch.manual_seed(0)
+    net = MuZeroNet(adapter.network_config(NetworkConfig(**TOY_NETWORK)))
+    params = RootParams(alpha=1.0, gamma=1.0, density_space=space, expert_children=True)  # P_adj = max_n pi_n
+    obs = torch.zeros(32, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
-        kids = adapter.root_children(net, out, obs, torch.zeros(16), 20, torch.Generator().manual_seed(0),
+        kids = adapter.root_children(net, out, obs, torch.zeros(32), 20, torch.Generator().manual_seed(0),
                                      np.random.default_rng(0), params)
-    # gamma = 1: P_adj = max_n pi_n, whose largest values are the experts' own peaks (children 0, 1)
-    assert set(np.argmax(kids.prior_logits, 1)) <= {0, 1}
+    top = np.argmax(kids.prior_logits, 1)
+    if expert_first:  # each expert's own latent is its density's peak
+        assert set(top) <= {0, 1}
+    else:  # on the box the most extreme sampled skill wins
+        assert not set(top) & {0, 1}
+        assert np.abs(kids.actions[np.arange(32), top]).max(-1).min() > 0.9
 
 
 def test_box_gaussian_expert_density_is_normalised_and_matches_samples():

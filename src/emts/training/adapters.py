@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from emts.networks.distributions import ATANH_CLIP, safe_atanh, tanh_log_det
 from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
 from emts.search import (
     emts_root_prior,
@@ -42,16 +43,6 @@ from emts.search import (
 )
 
 DISCRETE_LEVELS = np.linspace(-1.0, 1.0, 7)
-_LATENT_EDGE = 1.0 - 1e-6  # keep z inside the open box, where atanh and every density are finite
-
-
-def squash_log_jacobian(z: np.ndarray) -> np.ndarray:
-    """``sum_d log(1 - z_d^2)`` of latents ``z [..., d]`` in (-1, 1)^d -> ``[...]`` (float64).
-
-    ``log p_u(atanh z) = log p_z(z) + squash_log_jacobian(z)`` for any density p_z on the box.
-    """
-    z = np.clip(np.asarray(z, dtype=np.float64), -_LATENT_EDGE, _LATENT_EDGE)
-    return np.log1p(-z * z).sum(-1)
 
 
 class RootParams(NamedTuple):
@@ -178,14 +169,15 @@ class LatentSkillAdapter(_ContinuousAdapter):
         z = np.ascontiguousarray(z, dtype=np.float32)
         if params.expert_children:
             n = min(int(latents.shape[1]), k)
-            z[:, :n] = np.clip(latents[:, :n].numpy(), -_LATENT_EDGE, _LATENT_EDGE)
+            z[:, :n] = np.clip(latents[:, :n].numpy(), -ATANH_CLIP, ATANH_CLIP)
             source = source.copy()
             source[:, :n] = np.arange(n)
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
         if params.density_space == "pre_squash":
-            log_jac = squash_log_jacobian(z)  # [B, K]
+            # log p_u(atanh z) = log p_z(z) + sum_d log(1 - z_d^2)
+            log_jac = tanh_log_det(safe_atanh(zt.double())).numpy()  # [B, K]
             log_f = log_f + log_jac
             log_e = log_e + log_jac[:, None, :]
         logits = root_prior(log_f, log_e, params)
