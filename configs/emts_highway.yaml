@@ -1,4 +1,5 @@
-# The longer highway run behind docs/curves/emts_highway.{csv,png} (about 70 min on 2 cores):
+# The longer highway run behind docs/curves/emts_highway.{csv,png} (session 3 ran it to 106 k steps
+# at about 70 env steps/s; the full 150 k take about 40 min on the quiet 2-core machine):
 #   nice -n 10 emts train --config configs/emts_highway.yaml --out runs/emts_highway
 # (resume an interrupted run with: emts train --resume runs/emts_highway)
 algo: emts
@@ -10,7 +11,7 @@ experts:
   gamma: {start: 0.5, end: 0.0, decay_steps: 100000}
 temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
 learner:
-  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.13 s on one core)
+  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
   min_replay_decisions: 256
 selfplay:
   workers: 4
