@@ -13,9 +13,12 @@ temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
 learner:
   replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
   min_replay_decisions: 256
+network:
+  action_embedding: 64   # the skill enters the dynamics as 64 features, not 3 raw inputs (docs/training.md)
 selfplay:
   workers: 4
   groups: 2
+  random_child_fraction: 0.15   # execute a uniformly drawn root child in 15 % of self-play decisions
 eval:
   every_env_steps: 10000
   episodes: 24

@@ -110,6 +110,48 @@ def test_discrete_embedding_equals_one_hot_linear():
     assert torch.allclose(net.dynamics(s, a), ref, atol=1e-5)
 
 
+def test_continuous_action_embedding():
+    """With ``action_embedding = E`` the action enters g as 2 tanh(W a + b), and at
+    initialisation it carries a real share of the first dynamics layer's input (the raw 3-d
+    action next to a layer-normed 256-d state carries well under 1 %)."""
+    net = _net(action_embedding=16)
+    s = F.layer_norm(torch.randn(5, 32), (32,))
+    a = torch.rand(5, 3) * 2 - 1
+    feats = 2 * torch.tanh(a @ net.dyn_action.weight.t() + net.dyn_action.bias)
+    ref = F.layer_norm(s + net.dyn_out(F.relu(net.dyn_in(torch.cat([s, feats], 1)))), (32,))
+    assert torch.allclose(net.dynamics(s, a), ref, atol=1e-5)
+
+    def action_share(cfg_kw):
+        torch.manual_seed(0)
+        n = MuZeroNet(NetworkConfig(**cfg_kw))
+        state = F.layer_norm(torch.randn(4096, n.config.state_dim), (n.config.state_dim,))
+        act = torch.rand(4096, n.config.action_dim) * 2 - 1
+        with torch.no_grad():
+            x = act if n.dyn_action is None else 2 * torch.tanh(n.dyn_action(act))
+            ws, wa = n.dyn_in.weight[:, :n.config.state_dim], n.dyn_in.weight[:, n.config.state_dim:]
+            vs, va = (state @ ws.t()).var(0).mean(), (x @ wa.t()).var(0).mean()
+        return float(va / (va + vs))
+
+    assert action_share({}) < 0.01
+    assert action_share({"action_embedding": 64}) > 0.2
+    with pytest.raises(UserError, match="action_embedding"):
+        MuZeroNet(NetworkConfig(action_kind="discrete", action_embedding=8))
+
+
+def test_speed_input_reaches_the_state_and_is_required():
+    net = _randomise_heads(_net(speed_input=True))
+    obs = _obs(net.config, b=3)
+    with torch.inference_mode():
+        slow = net.initial_inference(obs, torch.tensor([0.0, 5.0, 10.0]))
+        fast = net.initial_inference(obs, torch.tensor([20.0, 5.0, 10.0]))
+    assert not torch.allclose(slow.state[0], fast.state[0]) and torch.equal(slow.state[1:], fast.state[1:])
+    with pytest.raises(ValueError, match="speed"):
+        net.initial_inference(obs)
+    plain = _net()  # without speed_input the speed is ignored
+    with torch.inference_mode():
+        assert torch.equal(plain.initial_inference(obs).state, plain.initial_inference(obs, torch.ones(3)).state)
+
+
 def test_policy_parameters_are_bounded():
     net = _net()
     cfg = net.config
@@ -149,9 +191,9 @@ def test_minmax_state_norm_and_discriminator_reward():
     assert all(torch.isfinite(t).all() for t in g)
 
 
-@pytest.mark.parametrize("kind", ["continuous", "discrete"])
-def test_gradients_flow_through_three_step_unroll(kind):
-    net = _randomise_heads(_net(action_kind=kind, bc_head=True))
+@pytest.mark.parametrize("kind,embed", [("continuous", 0), ("continuous", 16), ("discrete", 0)])
+def test_gradients_flow_through_three_step_unroll(kind, embed):
+    net = _randomise_heads(_net(action_kind=kind, bc_head=True, action_embedding=embed))
     cfg = net.config
     out = net.initial_inference(_obs(cfg))
     gen = torch.Generator().manual_seed(0)
@@ -170,7 +212,7 @@ def test_gradients_flow_through_three_step_unroll(kind):
         assert torch.isfinite(p.grad).all(), name
     # every part of h, g and f receives a signal
     for name in ["repr_conv.0.weight", "repr_fc.weight", "dyn_in.weight", "dyn_out.weight", "pred_hidden.weight",
-                 "pred_out.weight"] + (["dyn_action.weight"] if kind == "discrete" else []):
+                 "pred_out.weight"] + (["dyn_action.weight"] if kind == "discrete" or embed else []):
         assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
 
 
@@ -185,9 +227,9 @@ def test_scale_gradient():
 # ------------------------------------------------------------------- checkpoints
 
 
-@pytest.mark.parametrize("kind", ["continuous", "discrete"])
-def test_save_load_round_trip_exact(tmp_path, kind):
-    net = _randomise_heads(_net(action_kind=kind, bc_head=True, seed=3))
+@pytest.mark.parametrize("kind,embed", [("continuous", 0), ("continuous", 16), ("discrete", 0)])
+def test_save_load_round_trip_exact(tmp_path, kind, embed):
+    net = _randomise_heads(_net(action_kind=kind, bc_head=True, seed=3, action_embedding=embed))
     path = tmp_path / "net.safetensors"
     net.save(path, {"step": 123, "note": "x"})
     net2, meta = MuZeroNet.load_with_metadata(path, expected=net.config)

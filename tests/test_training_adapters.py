@@ -223,6 +223,39 @@ def test_actor_plans_decoded_skills_and_priors_reach_the_search():
     assert (np.argmax(plan.visits, 1) == np.argmax(logits, 1)).mean() >= 2 / 3
 
 
+@pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
+def test_explore_children_swaps_the_stated_share_uniformly_over_valid_children(fraction):
+    from emts.training.actor import explore_children
+
+    rng = np.random.default_rng(0)
+    b, k = 20000, 5
+    valid = np.ones((b, k), bool)
+    valid[:, 3:] = False  # children 3, 4 invalid (e.g. merged duplicates)
+    idx = np.zeros(b, np.int64)
+    out = explore_children(idx, valid, fraction, rng)
+    assert valid[np.arange(b), out].all()
+    assert out is idx or (idx == 0).all()  # the input is not modified
+    # a swapped row lands on each of the 3 valid children with probability 1/3, so child 0
+    # keeps 1 - 2f/3 of the rows and children 1, 2 get f/3 each
+    share = np.bincount(out, minlength=k) / b
+    np.testing.assert_allclose(share[:3], [1 - 2 * fraction / 3, fraction / 3, fraction / 3], atol=0.015)
+
+
+def test_actor_executes_random_children_only_when_asked():
+    from emts.training.actor import ActParams, Actor
+
+    adapter, net, _, params = _emts(alpha=1.0, gamma=1.0)
+    obs, speeds = np.zeros((64, 1, 8, 8), np.uint8), np.full(64, 5.0)
+    greedy = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
+    plan = greedy.plan(obs, speeds, ActParams(params, 0.0, False))
+    most = plan.visits.argmax(1)
+    assert (plan.child_index == most).mean() > 0.9  # greedy (ties aside) picks the most visited
+    explorer = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
+    plan = explorer.plan(obs, speeds, ActParams(params, 0.0, False, random_child=1.0))
+    assert (plan.child_index != plan.visits.argmax(1)).mean() > 0.5  # 7 of 8 draws miss the favourite
+    np.testing.assert_array_equal(plan.action, plan.children[np.arange(64), plan.child_index])
+
+
 def test_policy_loss_and_unroll_loss_hand_checks():
     from emts.training.losses import policy_loss, scalar_loss
 

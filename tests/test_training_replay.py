@@ -9,6 +9,15 @@ from emts.errors import UserError
 from emts.training.replay import ReplayBuffer, ReplaySpec, ReplayStore, Trajectory, load_trajectories
 
 SPEC = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3)
+SPEC_SPEED = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3, speed=True)
+
+
+def test_speed_field_is_optional_and_old_specs_read_without_it():
+    assert "speed" in SPEC_SPEED.fields and "speed" not in SPEC.fields
+    assert ReplayBuffer(SPEC_SPEED, 4).bytes_per_decision() == ReplayBuffer(SPEC, 4).bytes_per_decision() + 4
+    old = {k: v for k, v in SPEC.to_json().items() if k != "speed"}  # a session-3 replay's spec
+    assert ReplaySpec.from_json(old) == SPEC
+    assert ReplaySpec.from_json(SPEC_SPEED.to_json()) == SPEC_SPEED
 
 
 def random_traj(rng, n, terminal=True, boot=0.0, spec=SPEC) -> Trajectory:
@@ -25,25 +34,27 @@ def random_traj(rng, n, terminal=True, boot=0.0, spec=SPEC) -> Trajectory:
     return Trajectory(data, terminal, boot)
 
 
-def same(a: list, b: list) -> None:
+def same(a: list, b: list, spec: ReplaySpec = SPEC) -> None:
     assert [i for i, _ in a] == [i for i, _ in b]
     for (_, ta), (_, tb) in zip(a, b):
         assert ta.terminal == tb.terminal and ta.bootstrap_value == pytest.approx(tb.bootstrap_value)
-        for name in SPEC.fields:
+        for name in spec.fields:
             np.testing.assert_array_equal(ta.data[name], tb.data[name])
             assert ta.data[name].dtype == tb.data[name].dtype
 
 
-def test_round_trip_save_load_same_arrays(tmp_path):
+@pytest.mark.parametrize("spec", [SPEC, SPEC_SPEED])
+def test_round_trip_save_load_same_arrays(tmp_path, spec):
     rng = np.random.default_rng(0)
-    buf = ReplayBuffer(SPEC, 200)
+    buf = ReplayBuffer(spec, 200)
     for n, term in ((7, True), (12, False), (1, True)):
-        buf.add(random_traj(rng, n, term, 3.5))
+        buf.add(random_traj(rng, n, term, 3.5, spec=spec))
     buf.save(tmp_path / "replay.npz")
     loaded = ReplayBuffer.load(tmp_path / "replay.npz", capacity=200)
-    same(buf.trajectories(), loaded.trajectories())
+    assert loaded.spec == spec
+    same(buf.trajectories(), loaded.trajectories(), spec)
     assert loaded.num_decisions == buf.num_decisions == 20
-    for name in list(SPEC.fields) + ["traj_end", "traj_terminal", "traj_bootstrap", "live"]:
+    for name in list(spec.fields) + ["traj_end", "traj_terminal", "traj_bootstrap", "live"]:
         np.testing.assert_array_equal(loaded.data[name][:20], buf.data[name][:20])
     # the file holds no pickled objects: numpy refuses object arrays with allow_pickle=False anyway
     with np.load(tmp_path / "replay.npz", allow_pickle=False) as z:

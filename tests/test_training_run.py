@@ -53,6 +53,33 @@ def test_emts_learns_the_toy_task(tmp_path):
     assert rows[0].startswith("env_steps,") and len(rows) == len(res.evals) + 1
 
 
+@pytest.mark.parametrize("fraction", [0.0, 0.5])
+def test_speed_input_action_embedding_and_random_children_end_to_end(tmp_path, fraction):
+    """A toy run with a speed-aware, action-embedded network: the replay stores each decision's
+    speed, the agent reloads and acts, and with temperature 0 the executed skill differs from the
+    most visited child in about ``fraction * (K - 1) / K`` of the self-play decisions."""
+    from emts.training.agent import load_trained_agent
+    from emts.training.replay import load_trajectories
+    from emts.training.trainer import train
+
+    cfg = toy_config(env_steps=1500, temperature={"kind": "constant", "start": 0.0}, eval={"episodes": 2},
+                     network={"speed_input": True, "action_embedding": 16}, selfplay={"random_child_fraction": fraction},
+                     search={"exploration_fraction": 0.0})
+    train(cfg, tmp_path / "run")
+    data = [t.data for f in sorted((tmp_path / "run" / "replay").glob("chunk_*.npz")) for _, t in load_trajectories(f)[1]]
+    speed = np.concatenate([d["speed"] for d in data])
+    assert speed.min() >= 0.0 and speed.max() <= 10.0 and speed.std() > 0.5  # the toy car's m/s before each decision
+    executed = np.concatenate([d["action"] for d in data])
+    children = np.concatenate([d["children"] for d in data])
+    visits = np.concatenate([d["visits"] for d in data])
+    favourite = children[np.arange(len(visits)), visits.argmax(1)]
+    off = np.any(executed != favourite, axis=1).mean()
+    expected = fraction * (cfg.search.num_samples - 1) / cfg.search.num_samples
+    assert abs(off - expected) < 0.12, (off, expected)
+    agent = load_trained_agent(tmp_path / "run")
+    assert agent.actor.net.config.speed_input and agent.act(np.zeros((1, 8, 8), np.uint8), None).shape == (10, 2)
+
+
 @pytest.mark.parametrize("algo", ["muzero", "smz-discrete", "smz-continuous"])
 def test_baselines_train_on_the_toy_task(tmp_path, algo):
     from emts.training.agent import load_trained_agent

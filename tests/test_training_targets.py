@@ -70,6 +70,19 @@ def test_batched_targets_equal_reference_and_mask_past_the_end(terminal, boot):
     assert b.obs[0, 0, 0, 0] == 0 and b.obs[2, 0, 0, 0] == 3
 
 
+def test_unroll_batch_carries_the_speed_at_its_start_only_when_stored():
+    spec = ReplaySpec(obs_shape=(1, 2, 2), action_width=1, num_children=K, speed=True)
+    buf = ReplayBuffer(spec, 16)
+    t = _traj([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], spec=spec)
+    t.data["speed"][:] = [4.0, 5.5, 7.0]
+    buf.add(t)
+    b = make_unroll_batch(buf, np.array([0, 2, 1]), unroll=2, discount=0.9, td_steps=2)
+    np.testing.assert_array_equal(b.speed, [4.0, 7.0, 5.5])
+    plain = ReplayBuffer(_spec(experts=False), 16)
+    plain.add(_traj([1.0], [0.0], spec=_spec(experts=False)))
+    assert make_unroll_batch(plain, np.array([0]), unroll=2, discount=0.9, td_steps=2).speed is None
+
+
 def test_posterior_target_hand_computed_through_the_unroll_path():
     visits = [3, 1, 0]
     p_me = [0.2, 0.5, 0.3]

@@ -65,6 +65,11 @@ class NetworkConfig:
     state_dim: int = param(256, "size of the hidden state vector s", low=8, high=4096)
     hidden_dim: int = param(256, "width of the dynamics and prediction MLPs", low=8, high=4096)
     num_dynamics_blocks: int = param(1, "residual MLP blocks in the dynamics (the first takes the action)", low=1, high=8)
+    speed_input: bool = param(False, "give the representation h the ego speed besides the view ([v/10, (v/10)^2], "
+                              "v in m/s, next to the conv features), as the skill decoder and the expert encoders get it")
+    action_embedding: int = param(0, "continuous actions: 0 feeds the raw D-dim action next to the state into the dynamics; "
+                                  "E > 0 feeds E features 2*tanh(W a + b) instead (random-feature init, learned), so the "
+                                  "action carries a real share of the dynamics' input", low=0, high=4096)
     state_norm: str = param("layernorm", "hidden-state normalisation: layernorm (no affine) or minmax (MuZero, to [0, 1])",
                             choices=("layernorm", "minmax"))
     support_size: int = param(20, "value/reward support [-S, S] after h(x) (S=20 covers |x| <= 422)", low=1, high=600)
@@ -81,6 +86,9 @@ class NetworkConfig:
         if not self.log_std_min < self.init_log_std < self.log_std_max:
             raise UserError(f"network config: need log_std_min < init_log_std < log_std_max, got "
                             f"{self.log_std_min}, {self.init_log_std}, {self.log_std_max}")
+        if self.action_embedding and self.action_kind == "discrete":
+            raise UserError("network config: action_embedding applies to continuous actions; discrete actions "
+                            "already enter the dynamics through a learned embedding (set it to 0)")
 
     @property
     def in_channels(self) -> int:
@@ -112,6 +120,9 @@ class NetOutput(NamedTuple):
     reward_logits: Tensor | None  # [B, L] support logits, or [B, 1] discriminator logit; None from initial_inference
     policy: Tensor                # [B, P] flat policy parameters (layout: NetworkConfig.policy_spec)
     bc_policy: Tensor | None      # [B, P] behaviour-cloning policy, when config.bc_head
+
+
+SPEED_FEATURES = 2  # [v/10, (v/10)^2] with speed_input
 
 
 def scale_gradient(x: Tensor, scale: float) -> Tensor:
@@ -157,13 +168,24 @@ class MuZeroNet(nn.Module):
         # batch 64 (measured; the outputs agree to float rounding). Checkpoints store contiguous copies.
         self.repr_conv.to(memory_format=torch.channels_last)
         lh, lw = cfg.latent_hw
-        self.repr_fc = nn.Linear(c * lh * lw, s)
+        self.repr_fc = nn.Linear(c * lh * lw + (SPEED_FEATURES if cfg.speed_input else 0), s)
 
         # dynamics: block 0 takes the action
         if self._discrete:
             self.dyn_in = nn.Linear(s, hd, bias=False)
             self.dyn_action = nn.Embedding(cfg.num_actions, hd)  # == Linear on one-hot, bias folded in
             nn.init.uniform_(self.dyn_action.weight, -1.0 / math.sqrt(s), 1.0 / math.sqrt(s))
+        elif cfg.action_embedding:
+            # Why: next to S layer-normed state entries (variance 1 each), D raw action inputs of
+            # magnitude < 1 carry ~D / (3 S) of the first layer's input variance (0.4 % at
+            # D = 3, S = 256): the model starts action-blind and, on data where the executed
+            # skill varies little, stays so. E features of variance ~2 carry ~E / (E + S / 2).
+            e = cfg.action_embedding
+            self.dyn_action = nn.Linear(cfg.action_dim, e)
+            with torch.no_grad():
+                nn.init.normal_(self.dyn_action.weight, std=2.0)
+                nn.init.uniform_(self.dyn_action.bias, -1.0, 1.0)
+            self.dyn_in = nn.Linear(s + e, hd)
         else:
             self.dyn_in = nn.Linear(s + cfg.action_dim, hd)
             self.dyn_action = None
@@ -233,8 +255,9 @@ class MuZeroNet(nn.Module):
             return (s - lo) / (hi - lo).clamp_(min=1e-5)
         return F.layer_norm(s, (s.shape[1],))
 
-    def represent(self, obs: Tensor) -> Tensor:
-        """h: observation [B, C*stack, H, W] (uint8 in [0, 255], or float in [0, 1]) -> state [B, S]."""
+    def represent(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:
+        """h: observation [B, C*stack, H, W] (uint8 in [0, 255], or float in [0, 1]) and, with
+        ``speed_input``, the ego speed [B] in m/s -> state [B, S] (``speed`` is ignored otherwise)."""
         cfg = self.config
         if obs.dim() != 4 or tuple(obs.shape[1:]) != (cfg.in_channels, cfg.obs_height, cfg.obs_width):
             raise ValueError(f"observation must be [B, {cfg.in_channels}, {cfg.obs_height}, {cfg.obs_width}] "
@@ -242,6 +265,11 @@ class MuZeroNet(nn.Module):
         dtype = self.repr_fc.weight.dtype
         x = obs.to(dtype).mul_(1.0 / 255.0) if obs.dtype == torch.uint8 else obs.to(dtype)
         x = self.repr_conv(x).flatten(1)
+        if cfg.speed_input:
+            if speed is None:
+                raise ValueError("this network takes the ego speed (speed_input): pass speed [B] in m/s")
+            v = torch.as_tensor(speed, dtype=dtype).reshape(-1, 1) * (1.0 / 10.0)
+            x = torch.cat((x, v, v * v), 1)
         return self._normalise(F.linear(x, self.repr_fc.weight, self.repr_fc.bias))
 
     def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
@@ -249,6 +277,8 @@ class MuZeroNet(nn.Module):
         if self._discrete:
             x = torch.addmm(F.embedding(action, self.dyn_action.weight), state, self.dyn_in.weight.t())
         else:
+            if self.dyn_action is not None:
+                action = torch.tanh(F.linear(action, self.dyn_action.weight, self.dyn_action.bias)).mul(2.0)
             x = F.linear(torch.cat((state, action), 1), self.dyn_in.weight, self.dyn_in.bias)
         s = state + F.linear(F.relu(x), self.dyn_out.weight, self.dyn_out.bias)
         for blk in self.dyn_blocks:
@@ -280,9 +310,10 @@ class MuZeroNet(nn.Module):
         return d * (d.abs() + self._c_two)
 
     # -- public inference ------------------------------------------------------------------------
-    def initial_inference(self, obs: Tensor) -> NetOutput:
-        """Root: obs uint8 [B, C*stack, H, W] -> NetOutput with reward 0 and reward_logits None."""
-        state = self.represent(obs)
+    def initial_inference(self, obs: Tensor, speed: Tensor | None = None) -> NetOutput:
+        """Root: obs uint8 [B, C*stack, H, W] (+ speed [B] m/s with ``speed_input``) -> NetOutput
+        with reward 0 and reward_logits None."""
+        state = self.represent(obs, speed)
         vr, pol, bc = self._split(self._heads(state))
         v_logits = vr[:, :self._nv]
         value = self._decode(v_logits)
@@ -311,8 +342,8 @@ class MuZeroNet(nn.Module):
         """Reward logits of (s, a): [B, L] support logits, or [B, 1] discriminator logit D(s, a)."""
         return self._heads(self.dynamics(state, action))[:, self._nv:self._nv + self._nr]
 
-    def forward(self, obs: Tensor) -> NetOutput:
-        return self.initial_inference(obs)
+    def forward(self, obs: Tensor, speed: Tensor | None = None) -> NetOutput:
+        return self.initial_inference(obs, speed)
 
     # -- policies ----------------------------------------------------------------------------------
     def sample_children(self, policy: Tensor, k: int, generator: torch.Generator | None = None, *,

@@ -32,6 +32,7 @@ class ActParams(NamedTuple):
     root: RootParams = RootParams()
     temperature: float = 0.0  # 0 = most visited child
     noise: bool = False  # root Dirichlet noise (self-play only)
+    random_child: float = 0.0  # probability of executing a uniformly drawn valid root child (self-play only)
 
 
 class Plan(NamedTuple):
@@ -83,12 +84,14 @@ class Actor:
         with torch.inference_mode():
             obs_t = torch.from_numpy(np.ascontiguousarray(obs))
             speeds_t = torch.as_tensor(np.asarray(speeds, dtype=np.float32))
-            out = self.net.initial_inference(obs_t)
+            out = self.net.initial_inference(obs_t, speeds_t)
             kids = self.adapter.root_children(self.net, out, obs_t, speeds_t, self.k, self.gen, self.rng, params.root)
             root = RootOutput(prior_logits=kids.prior_logits, value=out.value.numpy(), embedding=out.state.numpy(),
                               actions=kids.actions, valid=kids.valid)
             res = search(root, self._recurrent_fn, settings, self.rng)
             idx = select_action(res, params.temperature, self.rng)
+            if params.random_child > 0.0:
+                idx = explore_children(idx, res.root_valid, params.random_child, self.rng)
             chosen = res.children_actions[np.arange(len(idx)), idx]
             env_actions = self.adapter.env_actions(chosen, np.asarray(speeds, dtype=np.float64))
         if was_training:
@@ -98,10 +101,28 @@ class Actor:
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
                     log_p_me=kids.log_p_me, expert_latents=kids.expert_latents)
 
-    def value_of(self, obs: np.ndarray) -> np.ndarray:
-        """The network's value [B] of observations [B, C, H, W] (bootstrap of cut episodes)."""
+    def value_of(self, obs: np.ndarray, speeds: np.ndarray | None = None) -> np.ndarray:
+        """The network's value [B] of observations [B, C, H, W] at speeds [B] m/s (bootstrap of cut episodes)."""
         with torch.inference_mode():
-            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs))).value.numpy().copy()
+            sp = None if speeds is None else torch.as_tensor(np.asarray(speeds, dtype=np.float32))
+            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp).value.numpy().copy()
+
+
+def explore_children(idx: np.ndarray, valid: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """``idx [B]`` with each row replaced, with probability ``fraction``, by a valid child
+    ``[B, K]`` drawn uniformly. Why: self-play otherwise executes the search's favourite, so
+    the model rarely sees what the other candidate skills lead to and cannot learn to rank them.
+    The stored visits (hence the policy target) are the search's, not the executed choice."""
+    b, k = valid.shape
+    swap = rng.random(b) < fraction
+    if not swap.any():
+        return idx
+    out = np.array(idx, copy=True)
+    for i in np.flatnonzero(swap):
+        choices = np.flatnonzero(valid[i])
+        if choices.size:
+            out[i] = choices[rng.integers(choices.size)]
+    return out
 
 
 def search_settings(cfg, adapter: ActionAdapter) -> SearchSettings:

@@ -137,6 +137,10 @@ class SelfPlayConfig:
     workers: int = param(4, "environment worker processes for self-play (MetaDrive: one engine each)", low=1, high=256)
     groups: int = param(2, "env groups pipelined: the search of one group overlaps the env steps of the others", low=1, high=8)
     worker_timeout_s: float = param(120.0, "a worker silent this long is killed and restarted", low=1.0)
+    random_child_fraction: float = param(
+        0.0, "probability that a self-play decision executes a uniformly drawn root child instead of one from the "
+        "visit counts, so the model sees the consequences of the candidates the search does not pick (the stored "
+        "visits and policy target stay the search's)", low=0.0, high=1.0)
 
 
 @dataclass(frozen=True)

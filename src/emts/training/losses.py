@@ -34,6 +34,7 @@ class TorchBatch(NamedTuple):
     policy: Tensor  # [B, J+1, K]
     policy_mask: Tensor  # [B, J+1]
     expert_latents: Tensor | None  # [B, J+1, N, d]
+    speed: Tensor | None = None  # [B] m/s at t (networks with speed_input)
 
 
 class LossWeights(NamedTuple):
@@ -83,7 +84,7 @@ def expert_aux_loss(policy: Tensor, latents: Tensor, num_components: int, dim: i
 
 def unroll(net: MuZeroNet, adapter: ActionAdapter, batch: TorchBatch, grad_scale: float) -> StepOutputs:
     """initial_inference at t, then J recurrent steps with the stored actions."""
-    out = net.initial_inference(batch.obs)
+    out = net.initial_inference(batch.obs, batch.speed)
     outs = [out]
     state = out.state
     for j in range(batch.actions.shape[1]):

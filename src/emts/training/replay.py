@@ -39,6 +39,7 @@ class ReplaySpec:
     num_children: int  # K
     num_experts: int = 0  # N (0 = no expert fields)
     latent_dim: int = 0  # d
+    speed: bool = False  # store the ego speed (m/s) per decision (networks with speed_input)
 
     @property
     def fields(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -53,6 +54,8 @@ class ReplaySpec:
             "valid": ((k,), np.dtype(np.bool_)),
             "steps": ((), np.dtype(np.int16)),
         }
+        if self.speed:
+            f["speed"] = ((), np.dtype(np.float32))
         if self.num_experts:
             f["log_p_me"] = ((k,), np.dtype(np.float32))
             f["expert_latents"] = ((self.num_experts, self.latent_dim), np.dtype(np.float32))
@@ -60,12 +63,12 @@ class ReplaySpec:
 
     def to_json(self) -> dict:
         return {"obs_shape": list(self.obs_shape), "action_width": self.action_width, "num_children": self.num_children,
-                "num_experts": self.num_experts, "latent_dim": self.latent_dim}
+                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "speed": self.speed}
 
     @classmethod
     def from_json(cls, d: dict) -> "ReplaySpec":
         return cls(tuple(d["obs_shape"]), int(d["action_width"]), int(d["num_children"]), int(d["num_experts"]),
-                   int(d["latent_dim"]))
+                   int(d["latent_dim"]), bool(d.get("speed", False)))
 
 
 class Trajectory(NamedTuple):

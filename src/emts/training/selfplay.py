@@ -123,8 +123,8 @@ class RoundStats(NamedTuple):
     episodes: list[EpisodeStats]
 
 
-def _record(plan: Plan, i: int, obs: np.ndarray, spec: ReplaySpec) -> dict:
-    rec = {"obs": obs, "action": plan.action[i], "root_value": plan.root_value[i], "children": plan.children[i],
+def _record(plan: Plan, i: int, obs: np.ndarray, speed: float, spec: ReplaySpec) -> dict:
+    rec = {"obs": obs, "speed": speed, "action": plan.action[i], "root_value": plan.root_value[i], "children": plan.children[i],
            "visits": plan.visits[i], "valid": plan.valid[i]}
     if spec.num_experts:
         rec["log_p_me"] = plan.log_p_me[i]
@@ -191,7 +191,7 @@ class Collector:
             env_steps += n
             failed = "worker_failure" in info
             if not failed:
-                rec = _record(plan, j, slot.obs, self.spec)
+                rec = _record(plan, j, slot.obs, slot.speed, self.spec)
                 rec["reward"], rec["steps"] = float(rew[j]), n
                 slot.records.append(rec)
                 slot.ret += float(rew[j])
@@ -203,7 +203,8 @@ class Collector:
         # a cut episode (not terminal) bootstraps from the network's value of its last observation
         cuts = [e for e in ended if not e[2] and not e[4] and not (self.timeout_is_terminal and e[1].get("timeout"))]
         if cuts:
-            values = self.actor.value_of(np.stack([self.slots[i].obs for i, *_ in cuts]))
+            values = self.actor.value_of(np.stack([self.slots[i].obs for i, *_ in cuts]),
+                                         np.array([self.slots[i].speed for i, *_ in cuts]))
             cut_values = {i: float(v) for (i, *_), v in zip(cuts, values)}
         for i, info, te, tr, failed, searched_value in ended:
             slot = self.slots[i]

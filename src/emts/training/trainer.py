@@ -198,7 +198,8 @@ class Trainer:
     def act_params(self, noise: bool = True) -> ActParams:
         t = self.counters.env_steps
         return ActParams(root=build.root_params(self.cfg, t), temperature=self.cfg.temperature.value(t),
-                         noise=noise and self.cfg.search.exploration_fraction > 0)
+                         noise=noise and self.cfg.search.exploration_fraction > 0,
+                         random_child=self.cfg.selfplay.random_child_fraction if noise else 0.0)
 
     def schedule_values(self) -> dict[str, float]:
         t = self.counters.env_steps
