@@ -51,6 +51,16 @@ def test_emts_learns_the_toy_task(tmp_path):
     assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
     rows = (tmp_path / "run" / "eval.csv").read_text().splitlines()
     assert rows[0].startswith("env_steps,") and len(rows) == len(res.evals) + 1
+    # one row per evaluation episode; its means are the evaluation's rates
+    import csv
+
+    with (tmp_path / "run" / "eval_episodes.csv").open() as f:
+        eps = list(csv.DictReader(f))
+    for ev in res.evals:
+        mine = [e for e in eps if int(e["env_steps"]) == ev["env_steps"]]
+        assert sorted(int(e["seed"]) for e in mine) == list(range(1_000_000, 1_000_000 + ev["episodes"]))
+        assert np.mean([e["success"] == "True" for e in mine]) == pytest.approx(ev["success_rate"])
+        assert np.mean([float(e["route_completion"]) for e in mine]) == pytest.approx(ev["completion_rate"], rel=1e-4)
 
 
 @pytest.mark.parametrize("fraction", [0.0, 0.5])

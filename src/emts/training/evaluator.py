@@ -9,8 +9,9 @@ import numpy as np
 from emts.training.actor import ActParams, Actor
 
 
-def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams) -> dict:
-    """Run one episode per seed (greedy: temperature 0, no noise); the pool's envs take seeds in turn."""
+def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams, episodes: list | None = None) -> dict:
+    """Run one episode per seed (greedy: temperature 0, no noise); the pool's envs take seeds in turn.
+    ``episodes``, if given, receives one dict per episode (in the order they finished)."""
     params = params._replace(temperature=0.0, noise=False)
     n_envs = min(pool.num_envs, len(seeds))
     queue = list(seeds)[::-1]
@@ -47,6 +48,8 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams)
                     restart.append(i)
         if restart:
             start(restart)
+    if episodes is not None:
+        episodes.extend(results)
     return summarize(results)
 
 

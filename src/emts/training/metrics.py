@@ -10,6 +10,9 @@ from emts.utils.io import atomic_path
 
 EVAL_FIELDS = ("env_steps", "decisions", "learner_steps", "wall_s", "episodes", "success_rate", "completion_rate",
                "crash_rate", "out_of_road_rate", "timeout_rate", "mean_return", "mean_episode_steps", "gamma", "alpha")
+# one row per greedy evaluation episode (eval_episodes.csv): which held-out seeds succeed, and how each ends
+EVAL_EPISODE_FIELDS = ("env_steps", "seed", "success", "route_completion", "crash", "out_of_road", "timeout", "return",
+                       "steps", "failed")
 
 
 class CsvLog:

@@ -41,7 +41,7 @@ from emts.training.checkpoint import (
 from emts.training.config import TrainConfig
 from emts.training.evaluator import evaluate_greedy
 from emts.training.learner import Learner, TrainingDiverged
-from emts.training.metrics import EVAL_FIELDS, CsvLog, TensorBoard, plot_learning_curve
+from emts.training.metrics import EVAL_EPISODE_FIELDS, EVAL_FIELDS, CsvLog, TensorBoard, plot_learning_curve
 from emts.training.replay import ReplayBuffer, ReplayStore
 from emts.training.selfplay import Collector, EpisodeStats
 from emts.training.targets import make_unroll_batch
@@ -114,6 +114,7 @@ class Trainer:
         self.policy_kind = cfg.targets.policy_target if self.adapter.uses_experts else "visits"
         self.train_log = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
         self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
+        self.eval_episode_log = CsvLog(self.run_dir / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
         self.recent: deque[EpisodeStats] = deque(maxlen=50)
         self.last_losses: dict[str, float] = {}
         self.pool = None
@@ -139,7 +140,7 @@ class Trainer:
         from emts.utils.io import atomic_write_json
 
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
-        for stale in ("train.csv", "eval.csv"):
+        for stale in ("train.csv", "eval.csv", "eval_episodes.csv"):
             (run_dir / stale).unlink(missing_ok=True)
         return cls(cfg, run_dir)
 
@@ -156,7 +157,7 @@ class Trainer:
                 raise UserError(f"cannot resume: {run_dir} holds no training run (no config.json, no checkpoint)")
             cfg = _with_changes(from_dict(TrainConfig, json.loads(cfg_file.read_text())), env_steps, log)
             sys.stderr.write(f"emts: note: {run_dir} has no checkpoint yet; starting it again from scratch\n")
-            for stale in ("train.csv", "eval.csv"):
+            for stale in ("train.csv", "eval.csv", "eval_episodes.csv"):
                 (run_dir / stale).unlink(missing_ok=True)
             return cls(cfg, run_dir)
         state, _, _ = read_training_checkpoint(ckpt)
@@ -258,8 +259,12 @@ class Trainer:
     def evaluate(self) -> dict:
         if self.eval_pool is None:
             self.eval_pool = build.make_pool(self.cfg, min(self.cfg.eval.workers, self.cfg.eval.episodes))
-        summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False))
+        episodes: list[dict] = []
+        summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False),
+                                  episodes)
         c = self.counters
+        for ep in sorted(episodes, key=lambda e: e["seed"]):
+            self.eval_episode_log.append({"env_steps": c.env_steps, **ep})
         row = {"env_steps": c.env_steps, "decisions": c.decisions, "learner_steps": c.learner_steps,
                "wall_s": self._wall(), **summary, **self.schedule_values()}
         self.evals.append(row)
@@ -332,6 +337,7 @@ class Trainer:
         # drop log rows the previous session wrote after its last checkpoint
         self.train_log.truncate_after(c.env_steps)
         self.eval_log.truncate_after(c.env_steps if c.last_eval_steps >= 0 else -1)
+        self.eval_episode_log.truncate_after(c.env_steps if c.last_eval_steps >= 0 else -1)
         self.tb = TensorBoard(self.run_dir / "tb" if cfg.log.tensorboard else None, purge_step=c.env_steps or None)
         bar = tqdm(total=cfg.env_steps, initial=min(c.env_steps, cfg.env_steps), unit="step", dynamic_ncols=True,
                    disable=not cfg.log.progress, desc=f"{cfg.algo} {cfg.scenario}", smoothing=0.05)
