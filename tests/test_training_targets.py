@@ -83,6 +83,28 @@ def test_unroll_batch_carries_the_speed_at_its_start_only_when_stored():
     assert make_unroll_batch(plain, np.array([0]), unroll=2, discount=0.9, td_steps=2).speed is None
 
 
+def test_network_bootstrap_reads_the_refreshed_values():
+    buf = ReplayBuffer(_spec(), 16)
+    buf.add(_traj([1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0], terminal=True))
+    np.testing.assert_array_equal(buf.data["value_estimate"][:4], [10, 20, 30, 40])  # the search values on add
+    seen = []
+
+    def value_fn(obs, speed):
+        seen.append(len(obs))
+        return 100.0 + obs[:, 0, 0, 0].astype(np.float32)  # obs of decision i holds i: value 100 + i
+
+    assert buf.refresh_values(value_fn, chunk=3) == 4 and seen == [3, 1]
+    search = make_unroll_batch(buf, np.array([0]), unroll=1, discount=0.5, td_steps=2)
+    net = make_unroll_batch(buf, np.array([0]), unroll=1, discount=0.5, td_steps=2, bootstrap="network")
+    # v_0 = 1 + 0.5 * 2 + 0.25 * v_2; v_1 = 2 + 0.5 * 3 + 0.25 * v_3
+    np.testing.assert_allclose(search.values[0], [1 + 1 + 0.25 * 30, 2 + 1.5 + 0.25 * 40])
+    np.testing.assert_allclose(net.values[0], [1 + 1 + 0.25 * 102, 2 + 1.5 + 0.25 * 103])
+    # a new trajectory written over old positions starts from its own search values again
+    buf.add(_traj([1.0] * 12, [7.0] * 12, terminal=True))
+    buf.add(_traj([1.0] * 4, [5.0] * 4, terminal=True))  # wraps to the start
+    np.testing.assert_array_equal(buf.data["value_estimate"][:4], [5, 5, 5, 5])
+
+
 def test_posterior_target_hand_computed_through_the_unroll_path():
     visits = [3, 1, 0]
     p_me = [0.2, 0.5, 0.3]

@@ -108,6 +108,14 @@ class TargetConfig:
                                   choices=("exp", "exp_normalized", "linear"))
     timeout_is_terminal: bool = param(True, "a timeout ends the episode in the value target (the time limit is part "
                                       "of the task and carries a penalty); false bootstraps through it")
+    bootstrap: str = param("search", "v_{t+n} of the value target: search = the root search value stored when the "
+                           "decision was collected (never updated); network = the current network's value of that "
+                           "observation, recomputed for the whole replay every refresh_every_decisions (reanalysed "
+                           "values: LightZero and EfficientZero bootstrap from a recent target network)",
+                           choices=("search", "network"))
+    refresh_every_decisions: int = param(1000, "with bootstrap=network: collected decisions between two refreshes of "
+                                         "the replay's values (a refresh costs one forward pass per stored decision)",
+                                         low=1)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ Conventions (one index = one decision of a trajectory of length L, discount gamm
 
 * reward target of unroll step j: the summed skill reward ``u_{t+j}`` of decision ``t+j``;
 * value target at position p: ``sum_{i<n} gamma^i u_{p+i} + gamma^n v_{p+n}``, where ``v`` is the
-  stored root search value; when ``p + n`` reaches the trajectory end ``L`` the tail is
+  stored root search value (``bootstrap="search"``) or the network's value refreshed over the
+  replay (``bootstrap="network"``, :meth:`ReplayBuffer.refresh_values`); when ``p + n`` reaches the trajectory end ``L`` the tail is
   ``gamma^(L-p) * v_after`` with ``v_after = 0`` for a terminal end and the stored bootstrap
   value otherwise (a cut episode);
 * past the end of a terminal trajectory the state is absorbing: reward 0, value 0 (trained),
@@ -60,7 +61,7 @@ class UnrollBatch(NamedTuple):
 
 
 def _value_targets(buf: ReplayBuffer, pos: np.ndarray, end: np.ndarray, terminal: np.ndarray, boot: np.ndarray,
-                   discount: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+                   discount: float, n: int, value_field: str = "root_value") -> tuple[np.ndarray, np.ndarray]:
     """Vectorised n-step targets at flat positions ``pos`` [...] of trajectories ending at ``end``
     [...] (positions may lie past the end: absorbing, see the module docstring) -> (targets, mask)."""
     d = buf.data
@@ -72,7 +73,7 @@ def _value_targets(buf: ReplayBuffer, pos: np.ndarray, end: np.ndarray, terminal
     z = (r * discount ** offs).sum(-1)
     boot_idx = pos + n
     has_boot = boot_idx < end
-    tail_value = np.where(has_boot, d["root_value"][np.minimum(boot_idx, cap - 1)], np.where(terminal, 0.0, boot))
+    tail_value = np.where(has_boot, d[value_field][np.minimum(boot_idx, cap - 1)], np.where(terminal, 0.0, boot))
     tail_power = np.where(has_boot, n, np.maximum(end - pos, 0))
     z = z + discount ** tail_power * tail_value
     past = pos >= end
@@ -105,8 +106,10 @@ def policy_targets(visits: np.ndarray, valid: np.ndarray, log_p_me: np.ndarray |
 
 
 def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount: float, td_steps: int,
-                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp") -> UnrollBatch:
-    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B]."""
+                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp",
+                      bootstrap: str = "search") -> UnrollBatch:
+    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B];
+    ``bootstrap="network"`` bootstraps from the replay's refreshed ``value_estimate``."""
     d = buf.data
     pos = np.asarray(pos, np.int64)
     end = d["traj_end"][pos]  # [B]
@@ -120,7 +123,8 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
 
     values, value_mask = _value_targets(buf, at, np.broadcast_to(end[:, None], at.shape),
                                         np.broadcast_to(terminal[:, None], at.shape),
-                                        np.broadcast_to(boot[:, None], at.shape), discount, td_steps)
+                                        np.broadcast_to(boot[:, None], at.shape), discount, td_steps,
+                                        "value_estimate" if bootstrap == "network" else "root_value")
     step = clipped[:, :unroll]
     step_inside = inside[:, :unroll]
     rewards = np.where(step_inside, d["reward"][step], 0.0).astype(np.float32)

@@ -117,6 +117,7 @@ class Trainer:
         self.eval_episode_log = CsvLog(self.run_dir / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
         self.recent: deque[EpisodeStats] = deque(maxlen=50)
         self.last_losses: dict[str, float] = {}
+        self._refreshed_at: int | None = None  # decisions counter at the last replay value refresh (None: never)
         self.pool = None
         self.eval_pool = None
         self.collector = None
@@ -220,10 +221,32 @@ class Trainer:
         self.counters.update_debt += lc.replay_ratio * new_decisions / lc.batch_size
         n = min(int(self.counters.update_debt), lc.max_updates_per_round)
         self.counters.update_debt = min(self.counters.update_debt - n, 4.0 * lc.max_updates_per_round)
+        t = self.cfg.targets
+        if n and t.bootstrap == "network" and (self._refreshed_at is None
+                                               or self.counters.decisions - self._refreshed_at >= t.refresh_every_decisions):
+            self.refresh_replay_values()
         for _ in range(n):
             self.last_losses = self.learner.update(self.sample_batch(lc.batch_size))
             self.counters.learner_steps += 1
             self.counters.samples_trained += lc.batch_size
+
+    def refresh_replay_values(self) -> int:
+        """Recompute the value every stored decision bootstraps from with the current network."""
+        net = self.net
+        was = net.training
+        net.eval()
+        try:
+            with torch.inference_mode():
+                def value_fn(obs, speed):
+                    sp = None if speed is None else torch.from_numpy(np.ascontiguousarray(speed))
+                    return net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp).value.numpy()
+
+                n = self.replay.refresh_values(value_fn)
+        finally:
+            if was:
+                net.train()
+        self._refreshed_at = self.counters.decisions
+        return n
 
     def sample_batch(self, batch_size: int):
         """One training batch of unrolls from the agent's replay. Hook: EfficientImitate replaces
@@ -233,7 +256,7 @@ class Trainer:
         t = self.cfg.targets
         pos = self.replay.sample_positions(batch_size, self.sample_rng)
         return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
-                                 t.posterior_lambda, t.posterior_visits)
+                                 t.posterior_lambda, t.posterior_visits, t.bootstrap)
 
     def _wall(self) -> float:
         return self._wall0 + time.perf_counter() - self._t0
