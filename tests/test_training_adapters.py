@@ -223,6 +223,38 @@ def test_actor_plans_decoded_skills_and_priors_reach_the_search():
     assert (np.argmax(plan.visits, 1) == np.argmax(logits, 1)).mean() >= 2 / 3
 
 
+def test_primitive_latents_decode_to_straight_speed_profiles():
+    """With the ramp stand-in decoder (z = (throttle, steer_0, steer_T)) the primitives are known:
+    throttle z_0 = the target, both steers 0; the table answers with the nearest grid speed."""
+    from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
+
+    adapter = make_adapter("emts", RampControlDecoder(), FixedExperts([[0.5, 0.0, 0.0], [-0.5, 0.5, 0.0]]))
+    table = PrimitiveLatents(adapter.env_actions, 3, max_speed=10.0, speed_step=2.0)
+    lat = table.latents(np.array([0.0, 4.9, 30.0]))  # rows 0, 2 (4 m/s) and the last (10 m/s)
+    assert lat.shape == (3, len(TARGET_THROTTLES), 3)
+    # 20 000 random candidates: close, not exact (the targets are 0.4 or more apart)
+    np.testing.assert_allclose(lat[:, :, 0], np.broadcast_to(TARGET_THROTTLES, (3, 4)), atol=0.1)
+    assert np.abs(lat[:, :, 1:]).max() < 0.03
+    acts = adapter.env_actions(lat[0], np.zeros(4))
+    np.testing.assert_allclose(acts[:, :, 0].mean(1), TARGET_THROTTLES, atol=0.1)
+
+
+@pytest.mark.parametrize("expert_children, m", [(False, 3), (True, 4)])
+def test_primitive_children_fill_the_last_root_slots(expert_children, m):
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
+    params = params._replace(expert_children=expert_children, primitive_children=m)
+    obs, speeds = torch.zeros(2, 1, 8, 8, dtype=torch.uint8), torch.tensor([3.0, 8.0])
+    with torch.inference_mode():
+        out = net.initial_inference(obs)
+        kids = adapter.root_children(net, out, obs, speeds, 8, torch.Generator().manual_seed(0),
+                                     np.random.default_rng(0), params)
+    np.testing.assert_array_equal(kids.source[:, -m:], -2)
+    np.testing.assert_allclose(kids.actions[:, -m:], adapter.primitives().latents(speeds.numpy())[:, :m])
+    if expert_children:
+        np.testing.assert_array_equal(kids.source[:, :2], [[0, 1], [0, 1]])
+    assert (kids.source[:, :-m] != -2).all() and np.isfinite(kids.prior_logits).all()
+
+
 @pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
 def test_explore_children_swaps_the_stated_share_uniformly_over_valid_children(fraction):
     from emts.training.actor import explore_children

@@ -55,6 +55,7 @@ class RootParams(NamedTuple):
     expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
     expert_children: bool = False  # the first N root children are the experts' latents themselves
+    primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
 
 
 class RootChildren(NamedTuple):
@@ -65,7 +66,7 @@ class RootChildren(NamedTuple):
     valid: np.ndarray | None  # [B, K] bool (None = all valid)
     log_p_me: np.ndarray | None = None  # [B, K] float32: log p_ME(z_k | o) (EMTS)
     expert_latents: np.ndarray | None = None  # [B, N, d] float32 (EMTS)
-    source: np.ndarray | None = None  # [B, K] int: -1 = network sample, n = expert n (EMTS)
+    source: np.ndarray | None = None  # [B, K] int: -1 = network sample, n = expert n, -2 = primitive (EMTS)
 
 
 class ActionAdapter:
@@ -155,6 +156,9 @@ class LatentSkillAdapter(_ContinuousAdapter):
 
         ``params.expert_children``: the first min(N, K) children are the N experts' latents
         themselves (the authors' code), so the search always sees each expert's proposal.
+        ``params.primitive_children = M``: the last M children are straight speed profiles at
+        the current speed (hard brake, hold, brake, accelerate; :mod:`emts.training.primitives`),
+        skills the experts and f in practice never propose.
         ``params.density_space="pre_squash"``: every density (f, pi_n, hence P_adj, beta and
         p_ME) is taken of ``u = atanh(z)``, i.e. the box density times ``prod_d (1 - z_d^2)``.
         Why: a tanh-squashed density on the box peaks at the box edges once its pre-squash
@@ -172,6 +176,13 @@ class LatentSkillAdapter(_ContinuousAdapter):
             z[:, :n] = np.clip(latents[:, :n].numpy(), -ATANH_CLIP, ATANH_CLIP)
             source = source.copy()
             source[:, :n] = np.arange(n)
+        if params.primitive_children:
+            table = self.primitives()
+            m = min(int(params.primitive_children), table.num_primitives, k - (int(latents.shape[1]) if params.expert_children else 0))
+            if m > 0:
+                z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
+                source = source.copy()
+                source[:, k - m:] = -2
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
@@ -184,6 +195,14 @@ class LatentSkillAdapter(_ContinuousAdapter):
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
+
+    def primitives(self):
+        """The primitive-latent table of this decoder (built on first use, ~1 s; deterministic)."""
+        if getattr(self, "_primitives", None) is None:
+            from emts.training.primitives import PrimitiveLatents
+
+            self._primitives = PrimitiveLatents(self.env_actions, self.action_width)
+        return self._primitives
 
     def env_actions(self, chosen, speeds):
         z = torch.from_numpy(np.ascontiguousarray(chosen, dtype=np.float32))

@@ -83,6 +83,10 @@ class ExpertConfig:
     expert_children: bool = param(False, "the first N root children are the N experts' latents themselves "
                                   "(authors' code), the other K - N are sampled (off: on the toy task it locks the "
                                   "search onto the experts and learning collapses; docs/training.md)")
+    primitive_children: int = param(0, "the last M root children are straight speed profiles at the current speed "
+                                    "(hard brake, hold, brake, accelerate, in that order; M <= 4): in the shipped "
+                                    "skill space the experts and f never propose braking (docs/training.md)",
+                                    low=0, high=4)
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
     weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
