@@ -1,8 +1,6 @@
 """Experts: demonstration datasets, intention encoders, densities (fast; short real MetaDrive runs)."""
 
 import json
-import math
-import os
 from pathlib import Path
 
 import numpy as np

@@ -11,7 +11,6 @@ import argparse
 import importlib
 import json
 import sys
-from pathlib import Path
 
 from emts.errors import UserError
 

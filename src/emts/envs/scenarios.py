@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from emts.envs.config import INTERSECTION_TASKS, SCENARIOS, EnvConfig
+from emts.envs.config import SCENARIOS, EnvConfig
 from emts.envs.offline import prepare_metadrive
 from emts.envs.reward import Outcome, reward_terms, total_reward
 from emts.errors import UserError
