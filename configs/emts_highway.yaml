@@ -1,5 +1,6 @@
 # The longer highway run behind docs/curves/emts_highway.{csv,png} (session 4: run v6, 100 k env
-# steps, about 35 min alone on the 2-core machine; docs/training.md, "The longer highway run"):
+# steps in about 35 min alone on the 2-core machine, then resumed to 240 k with --env-steps;
+# docs/training.md, "The longer highway run"):
 #   nice -n 10 emts train --config configs/emts_highway.yaml --out runs/emts_highway
 # (resume an interrupted run with: emts train --resume runs/emts_highway)
 algo: emts
