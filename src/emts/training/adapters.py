@@ -197,7 +197,8 @@ class LatentSkillAdapter(_ContinuousAdapter):
         return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
 
     def primitives(self):
-        """The primitive-latent table of this decoder (built on first use, ~1 s; deterministic)."""
+        """The primitive-latent table of this decoder (built on first use, 1-8 s on the shared
+        machine; deterministic)."""
         if getattr(self, "_primitives", None) is None:
             from emts.training.primitives import PrimitiveLatents
 

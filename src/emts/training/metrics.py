@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 from emts.utils.io import atomic_path
 
@@ -23,13 +23,17 @@ class CsvLog:
         self.fields = list(fields)
 
     def append(self, row: dict[str, Any]) -> None:
+        self.extend([row])
+
+    def extend(self, rows: Iterable[dict[str, Any]]) -> None:
+        """Append rows in one open of the file."""
         new = not self.path.is_file()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
             if new:
                 w.writeheader()
-            w.writerow({k: _fmt(row.get(k, "")) for k in self.fields})
+            w.writerows({k: _fmt(row.get(k, "")) for k in self.fields} for row in rows)
             f.flush()
 
     def rows(self) -> list[dict[str, str]]:

@@ -231,20 +231,9 @@ class Trainer:
             self.counters.samples_trained += lc.batch_size
 
     def refresh_replay_values(self) -> int:
-        """Recompute the value every stored decision bootstraps from with the current network."""
-        net = self.net
-        was = net.training
-        net.eval()
-        try:
-            with torch.inference_mode():
-                def value_fn(obs, speed):
-                    sp = None if speed is None else torch.from_numpy(np.ascontiguousarray(speed))
-                    return net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp).value.numpy()
-
-                n = self.replay.refresh_values(value_fn)
-        finally:
-            if was:
-                net.train()
+        """Recompute the value every stored decision bootstraps from with the current network
+        (the actor shares the learner's network)."""
+        n = self.replay.refresh_values(self.actor.value_of)
         self._refreshed_at = self.counters.decisions
         return n
 
@@ -286,8 +275,7 @@ class Trainer:
         summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False),
                                   episodes)
         c = self.counters
-        for ep in sorted(episodes, key=lambda e: e["seed"]):
-            self.eval_episode_log.append({"env_steps": c.env_steps, **ep})
+        self.eval_episode_log.extend({"env_steps": c.env_steps, **ep} for ep in sorted(episodes, key=lambda e: e["seed"]))
         row = {"env_steps": c.env_steps, "decisions": c.decisions, "learner_steps": c.learner_steps,
                "wall_s": self._wall(), **summary, **self.schedule_values()}
         self.evals.append(row)
