@@ -288,3 +288,130 @@ def test_encoder_agent_returns_a_decoded_skill():
     assert a.shape == (10, 2) and np.all(np.abs(a) <= 1)
 
 
+
+
+# -- mixed control (DAgger) and braking weights ------------------------------------------------
+class _Const:
+    def __init__(self, name, action, T=None):
+        self.name, self.action, self.T, self.calls = name, np.asarray(action, float), T, 0
+
+    def reset(self, env, seed):
+        self.calls = 0
+
+    def act(self, obs, env):
+        self.calls += 1
+        return np.repeat(self.action[None], self.T, 0) if self.T else self.action.copy()
+
+
+@pytest.mark.parametrize("share,takeover", [(1.0, 5), (0.0, 5), (0.5, 20), (0.3, 3)])
+def test_mixed_control_alternates_expert_segments_and_learner_skills(share, takeover):
+    from emts.experts.dataset import MixedControlDriver
+
+    expert, learner = _Const("expert-x", [0.9, 0.0]), _Const("enc", [-0.5, 0.1], T=10)
+    d = MixedControlDriver(expert, learner, share, takeover)
+    d.reset(None, 3)
+    flags, acts = [], []
+    for _ in range(3000):
+        acts.append(d.act(None, None))
+        flags.append(d.expert_in_control)
+    flags = np.array(flags)
+    acts = np.array(acts)
+    assert d.name == "expert-x" and expert.calls == 3000  # the expert sees every step
+    np.testing.assert_array_equal(acts[flags], np.tile([0.9, 0.0], (flags.sum(), 1)))
+    np.testing.assert_array_equal(acts[~flags], np.tile([-0.5, 0.1], ((~flags).sum(), 1)))
+    # runs: expert segments are multiples of `takeover`, learner runs multiples of T = 10
+    edges = np.flatnonzero(np.diff(flags.astype(int))) + 1
+    runs = np.split(flags, edges)
+    for r in runs[:-1]:
+        assert len(r) % (takeover if r[0] else 10) == 0
+    assert learner.calls * 10 >= (~flags).sum() > (learner.calls - 1) * 10
+    if share == 1.0:
+        assert flags.all()
+    elif share == 0.0:
+        assert not flags.any()
+    else:  # the share of decisions the expert takes over is about `share`
+        decisions_expert = sum(len(r) // takeover for r in runs if r[0])
+        assert abs(decisions_expert / (decisions_expert + learner.calls) - share) < 0.12
+
+
+def test_mixed_control_windows_are_the_experts_only():
+    from emts.experts.train import episode_windows
+
+    ep = _fake_episode(L=60)
+    control = np.zeros(60, bool)
+    control[3:25] = True  # 22 expert steps: windows starting at 4..14 (stride 2) lie inside
+    control[40:50] = True  # exactly one window: starting at 40
+    ep["expert_control"] = control
+    _, _, acts, starts = episode_windows(ep, 10, 2)
+    assert starts.tolist() == [4, 6, 8, 10, 12, 14, 40]
+    for a, t in zip(acts, starts):
+        np.testing.assert_array_equal(a, ep["actions"][t:t + 10])
+    ep.pop("expert_control")
+    assert len(episode_windows(ep, 10, 2)[3]) == 26  # an ordinary demonstration: every window
+    # the flag survives the file round trip
+    ep["expert_control"] = control
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        back = read_episode(write_episode(d, ep))
+    np.testing.assert_array_equal(back["expert_control"], control)
+
+
+def test_brake_weight_pulls_the_encoder_towards_the_rare_braking_windows():
+    """No cue tells braking from driving windows: the fit is the weighted mean window, so up-weighting
+    the 10 % braking windows must lower their error and raise the others'."""
+    from emts.experts.train import EncoderTrainConfig, Windows, action_mse, predict, train_encoder, window_weights
+
+    dec = _tiny_decoder()
+    n = 200
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randint(0, 256, (n, 5, 84, 84), generator=g, dtype=torch.uint8)
+    speed = torch.full((n,), 5.0)
+    braking = torch.arange(n) % 10 == 0
+    with torch.no_grad():
+        fast, slow = dec.actions(torch.tensor([[0.6, 0.0, 0.0], [-0.9, 0.0, 0.0]]), torch.full((2,), 5.0))
+    acts = torch.where(braking[:, None, None], slow, fast)
+    w = Windows(obs, speed, acts, np.array(["highway"] * n), np.arange(n), np.zeros(n, int))
+    cfg1 = EncoderTrainConfig(epochs=6, batch_size=50, lr=3e-3, dropout=0.0, shift_px=0, brake_threshold=float(
+        (slow[..., 0].mean() + fast[..., 0].mean()) / 2))
+    weights = window_weights(w, cfg1)
+    assert torch.equal(weights, torch.ones(n))
+    cfg10 = EncoderTrainConfig(**{**cfg1.__dict__, "brake_weight": 9.0})
+    np.testing.assert_array_equal(window_weights(w, cfg10).numpy(), np.where(braking.numpy(), 9.0, 1.0))
+    errs = {}
+    for name, cfg in (("plain", cfg1), ("weighted", cfg10)):
+        bank, _ = train_encoder(w, w, dec, cfg, None, progress=False)
+        mse = action_mse(dec, predict(bank, w), w)
+        errs[name] = (float(mse[braking].mean()), float(mse[~braking].mean()))
+    assert errs["weighted"][0] < 0.7 * errs["plain"][0]
+    assert errs["weighted"][1] > errs["plain"][1]
+
+
+def test_mixed_control_collection_on_metadrive(tmp_path):
+    """Real MetaDrive: the shipped encoder drives, the expert takes over; the record says who drove."""
+    from emts.envs.config import EnvConfig
+    from emts.experts.train import episode_windows
+
+    cfg = EnvConfig(scenario="highway", time_limit=60)
+    root = tmp_path / "dagger"
+    req = CollectRequest("expert-cruise", cfg, 2, root, seed=11, learner="expert-cruise", expert_share=0.5,
+                         takeover_steps=20)
+    m = collect(req, progress=False)
+    assert m["complete"] and m["mixed_control"] == {"learner": "expert-cruise", "expert_share": 0.5, "takeover_steps": 20}
+    for s in (11, 12):
+        ep = read_episode(episode_path(root, s))
+        c = ep["expert_control"]
+        assert c.shape == (ep["length"],) and c.dtype == np.bool_
+        assert m["episodes"][s - 11]["expert_step_share"] == pytest.approx(c.mean())
+        starts = episode_windows(ep, 10, 2)[3]
+        assert all(c[t:t + 10].all() for t in starts)
+    both = np.concatenate([read_episode(episode_path(root, s))["expert_control"] for s in (11, 12)])
+    assert 0 < both.mean() < 1  # both drove (seeded per episode: fixed for these seeds)
+    with pytest.raises(UserError, match="another mixed_control"):
+        collect(CollectRequest("expert-cruise", cfg, 2, root, seed=11), progress=False)
+    with pytest.raises(UserError, match="expert-share"):
+        collect(CollectRequest("expert-cruise", cfg, 2, tmp_path / "y", seed=11, learner="expert-cruise",
+                               expert_share=0.0), progress=False)
+    with pytest.raises(UserError):
+        collect(CollectRequest("expert-cruise", cfg, 2, tmp_path / "z", seed=11, learner="no/such.safetensors"),
+                progress=False)

@@ -435,3 +435,29 @@ def test_baseline_metadrive_highway_smoke_run(tmp_path, algo):
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
     assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 10
+
+
+def test_experts_encoders_key_loads_the_named_checkpoints(tmp_path):
+    """``experts.encoders`` replaces the shipped encoders by the named checkpoints, in that order."""
+    import shutil
+
+    import torch
+
+    from emts.errors import UserError
+    from emts.experts.encoder import default_checkpoint
+    from emts.training import build
+
+    base = {"algo": "emts", "scenario": "highway", "log": {"progress": False}}
+    two = [str(tmp_path / "a.safetensors"), str(tmp_path / "b.safetensors")]
+    shutil.copy(default_checkpoint("expert-aggressive"), two[0])
+    shutil.copy(default_checkpoint("expert-normal"), two[1])
+    parts = build.build_parts(from_dict(TrainConfig, {**base, "experts": {"encoders": two}}))
+    shipped = build.build_parts(from_dict(TrainConfig, base))
+    assert parts.experts.num_experts == 2 and shipped.experts.num_experts == 3
+    obs = np.random.default_rng(0).integers(0, 256, (2, 5, 84, 84), dtype=np.uint8)
+    v = torch.tensor([5.0, 12.0])
+    mine, theirs = parts.experts.latents(obs, v), shipped.experts.latents(obs, v)
+    torch.testing.assert_close(mine[:, 0], theirs[:, 1])  # shipped order: normal, aggressive, cruise
+    torch.testing.assert_close(mine[:, 1], theirs[:, 0])
+    with pytest.raises(UserError, match="experts.encoders"):
+        build.build_parts(from_dict(TrainConfig, {**base, "experts": {"encoders": [str(tmp_path / "none.safetensors")]}}))

@@ -17,7 +17,8 @@ def cmd_collect(args) -> int:
 
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
-    req = CollectRequest(args.expert, _env_config(args), args.episodes, Path(args.out), args.seed, args.workers)
+    req = CollectRequest(args.expert, _env_config(args), args.episodes, Path(args.out), args.seed, args.workers,
+                         args.learner, args.expert_share, args.takeover_steps)
     manifest = collect(req)
     s = manifest["summary"]
     print(f"{manifest['expert']} on {manifest['scenario']}: {s['episodes']}/{args.episodes} episodes, {s['steps']} steps, "
@@ -130,6 +131,12 @@ def register(sub) -> None:
     c.add_argument("--seed", type=int, default=0, help="first training seed")
     c.add_argument("--out", required=True, help="dataset directory")
     c.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    c.add_argument("--learner", default=None, metavar="ENCODER",
+                   help="mixed control (DAgger): this intention encoder (checkpoint or shipped expert name) drives, "
+                        "the expert takes over now and then; only the expert's windows train")
+    c.add_argument("--expert-share", type=float, default=0.5,
+                   help="mixed control: chance that the expert takes over at each learner decision")
+    c.add_argument("--takeover-steps", type=int, default=20, help="mixed control: steps the expert drives once it takes over")
     add_config_args(c, EnvConfig, prefix="env.")
     c.set_defaults(func=cmd_collect)
 

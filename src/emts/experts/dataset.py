@@ -21,6 +21,7 @@ key                    dtype, shape                meaning
 ``lane_index``         int16 [L]                   lateral lane index after step t
 ``road``               str [L]                     road id after step t (lane changes = index changes on one road)
 ``heading_rad``        float32 [L]                 (optional) ego world heading when ``obs[t]`` was seen
+``expert_control``     bool [L]                    (optional, mixed-control datasets) the expert drove step t
 ``seed`` ... scalars   0-d arrays                  see :data:`OUTCOME_KEYS`
 =====================  ==========================  =============================================
 
@@ -28,6 +29,14 @@ The set of seeds of a dataset is fixed by ``seed_start`` and ``episodes`` (train
 ``[0, env.train_seeds)``); collection skips seeds whose file exists and loads, re-records
 missing or unreadable ones, and rebuilds the manifest from the files, so an interrupted
 collection resumes without losing or duplicating episodes.
+
+**Mixed control (DAgger).** With a ``learner`` (an intention encoder, ``--learner``), the learner
+and the expert take turns: at each decision the learner is due, the expert takes over for
+``takeover_steps`` steps with probability ``expert_share``, otherwise the learner executes one
+skill (T steps, open loop, as EMTS acts). ``expert_control`` marks the expert's steps; only
+windows driven by the expert throughout are training windows (:mod:`emts.experts.train`), so an
+encoder learns what its expert does *from the states the encoder itself reaches*. The expert
+policy sees every step (its lane and timers stay in sync while the learner drives).
 """
 
 from __future__ import annotations
@@ -50,7 +59,7 @@ MANIFEST = "dataset.json"
 EPISODE_DIR = "episodes"
 OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
                 "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
-OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ())}
+OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
 ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
               "speed_mps": (np.float32, ()), "dones": (np.bool_, ()), "front_dist_m": (np.float32, ()),
               "lane_index": (np.int16, ()), "road": (None, ())}
@@ -61,6 +70,43 @@ def episode_path(root: str | Path, seed: int) -> Path:
 
 
 # -- recording --------------------------------------------------------------------------------
+class MixedControlDriver:
+    """The expert and a learner taking turns (see "Mixed control" in the module docstring).
+
+    ``expert_in_control`` says who produced the last action of :meth:`act`.
+    """
+
+    def __init__(self, expert, learner, expert_share: float, takeover_steps: int):
+        self.expert, self.learner = expert, learner
+        self.name = expert.name
+        self.expert_share, self.takeover_steps = float(expert_share), int(takeover_steps)
+        self.rng = np.random.default_rng(0)
+        self.queue: list[np.ndarray] = []
+        self.expert_left = 0
+        self.expert_in_control = True
+
+    def reset(self, env, seed: int) -> None:
+        self.expert.reset(env, seed)
+        self.learner.reset(env, seed)
+        self.rng = np.random.default_rng([int(seed), 7])
+        self.queue, self.expert_left = [], 0
+
+    def act(self, obs, env) -> np.ndarray:
+        a_expert = np.asarray(self.expert.act(obs, env), dtype=np.float64).reshape(2)  # every step: keeps its state
+        if self.expert_left == 0 and not self.queue:
+            if self.rng.random() < self.expert_share:
+                self.expert_left = self.takeover_steps
+            else:
+                skill = np.asarray(self.learner.act(obs, env), dtype=np.float64)
+                self.queue = list(skill.reshape(-1, 2))
+        if self.expert_left > 0:
+            self.expert_left -= 1
+            self.expert_in_control = True
+            return a_expert
+        self.expert_in_control = False
+        return self.queue.pop(0)
+
+
 def record_episode(env, driver, seed: int) -> dict[str, Any]:
     """Drive one episode with ``driver``; returns the episode's arrays and outcome (see module doc)."""
     from emts.experts.metrics import measure_step
@@ -69,8 +115,12 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
     driver.reset(env, int(seed))
     speed = float(info["speed_mps"])
     frames, actions, rewards, speeds, fronts, lanes, roads, headings = [], [], [], [], [], [], [], []
+    control: list[bool] = []
+    mixed = isinstance(driver, MixedControlDriver)
     while True:
         a = np.clip(np.asarray(driver.act(obs, env), dtype=np.float64).reshape(2), -1.0, 1.0)
+        if mixed:
+            control.append(driver.expert_in_control)
         frames.append(obs)
         headings.append(float(env.vehicle.heading_theta))
         actions.append(a)
@@ -87,7 +137,9 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
     n = len(actions)
     dones = np.zeros(n, bool)
     dones[-1] = True
+    extra = {"expert_control": np.asarray(control, bool)} if mixed else {}
     return {
+        **extra,
         "obs": np.stack(frames).astype(np.uint8),
         "actions": np.asarray(actions, np.float32),
         "rewards": np.asarray(rewards, np.float32),
@@ -180,6 +232,8 @@ def episode_meta(ep: dict[str, Any]) -> dict[str, Any]:
 
     meta = {k: ep[k] for k in OUTCOME_KEYS if k not in ("expert", "scenario")}
     meta["file"] = f"{EPISODE_DIR}/{int(ep['seed'])}.npz"
+    if "expert_control" in ep:
+        meta["expert_step_share"] = float(np.mean(ep["expert_control"]))
     lc = count_lane_changes(ep["lane_index"], ep["road"])
     meta["style"] = style_summary(ep["speed_mps"], ep["front_dist_m"], lc, float(ep["distance_m"]))
     return meta
@@ -243,6 +297,27 @@ class CollectRequest:
     out: Path
     seed: int = 0
     workers: int = 1
+    learner: str | None = None  # mixed control: an encoder checkpoint or shipped expert name
+    expert_share: float = 0.5  # mixed control: chance that the expert takes over at a learner decision
+    takeover_steps: int = 20  # mixed control: steps the expert drives once it takes over
+
+    @property
+    def mixed(self) -> dict[str, Any] | None:
+        if self.learner is None:
+            return None
+        return {"learner": self.learner, "expert_share": self.expert_share, "takeover_steps": self.takeover_steps}
+
+
+def make_collect_driver(expert: str, mixed: dict[str, Any] | None):
+    from emts.experts.drivers import make_driver
+
+    driver = make_driver(expert)
+    if mixed is None:
+        return driver
+    from emts.evaluation.agents import make_agent
+
+    learner = make_agent(mixed["learner"] if mixed["learner"].startswith("encoder:") else f"encoder:{mixed['learner']}")
+    return MixedControlDriver(driver, learner, mixed["expert_share"], mixed["takeover_steps"])
 
 
 def dataset_seeds(req: CollectRequest) -> list[int]:
@@ -253,10 +328,14 @@ def dataset_seeds(req: CollectRequest) -> list[int]:
     return seeds
 
 
-def _collect_in_worker(env, expert: str, seed: int, root: str) -> dict[str, Any]:
-    from emts.experts.drivers import make_driver
+_WORKER_DRIVERS: dict[str, Any] = {}
 
-    ep = record_episode(env, make_driver(expert), seed)
+
+def _collect_in_worker(env, expert: str, seed: int, root: str, mixed: dict[str, Any] | None = None) -> dict[str, Any]:
+    key = json.dumps([expert, mixed], sort_keys=True)
+    if key not in _WORKER_DRIVERS:  # an encoder loads once per worker, not once per episode
+        _WORKER_DRIVERS[key] = make_collect_driver(expert, mixed)
+    ep = record_episode(env, _WORKER_DRIVERS[key], seed)
     write_episode(root, ep)
     return episode_meta(ep)
 
@@ -272,6 +351,7 @@ def build_manifest(root: Path, req: CollectRequest, seeds: list[int], metas: dic
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "expert": req.expert, "scenario": req.env.scenario,
         "env_config": to_dict(req.env), "seed_start": req.seed, "episodes_requested": req.episodes,
+        "mixed_control": req.mixed,
         "complete": n == len(seeds), "missing_seeds": [s for s in seeds if s not in metas],
         "summary": {"episodes": n, "steps": int(sum(e["length"] for e in eps)), "success_rate": mean("success"),
                     "crash_rate": mean("crash"), "out_of_road_rate": mean("out_of_road"), "timeout_rate": mean("timeout"),
@@ -290,9 +370,10 @@ def _check_existing_manifest(root: Path, req: CollectRequest) -> None:
         old = json.loads(mpath.read_text())
     except (OSError, ValueError):
         return  # rebuilt from the files below
-    want = {"expert": req.expert, "scenario": req.env.scenario, "env_config": json.loads(json.dumps(to_dict(req.env)))}
+    want = {"expert": req.expert, "scenario": req.env.scenario, "env_config": json.loads(json.dumps(to_dict(req.env))),
+            "mixed_control": req.mixed}
     for k, v in want.items():
-        if old.get(k) != v:
+        if old.get(k) != v and not (k == "mixed_control" and v is None and k not in old):
             raise UserError(f"{root} already holds a dataset with another {k} ({old.get(k)!r} vs {v!r}); "
                             "use another --out directory")
 
@@ -305,6 +386,12 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
     from emts.utils.io import atomic_write_json
 
     make_driver(req.expert)  # fail fast on an unknown name
+    if req.learner is not None:
+        if not 0.0 < req.expert_share <= 1.0:
+            raise UserError(f"--expert-share must lie in (0, 1], got {req.expert_share}")
+        if req.takeover_steps < 1:
+            raise UserError(f"--takeover-steps must be at least 1, got {req.takeover_steps}")
+        make_collect_driver(req.expert, req.mixed)  # fail fast on a missing or unreadable learner
     root = Path(req.out)
     seeds = dataset_seeds(req)
     _check_existing_manifest(root, req)
@@ -316,8 +403,9 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
         if p.is_file():
             try:
                 ep = read_episode(p)
-                if ep["expert"] != req.expert or ep["scenario"] != req.env.scenario:
-                    raise UserError("another expert or scenario")
+                if ep["expert"] != req.expert or ep["scenario"] != req.env.scenario or \
+                        ("expert_control" in ep) != (req.learner is not None):
+                    raise UserError("another expert, scenario or control mode")
                 metas[s] = episode_meta(ep)
                 continue
             except UserError:
@@ -342,7 +430,7 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             env = make_env(req.env.scenario, config=req.env)
             try:
                 for s in todo:
-                    done(_collect_in_worker(env, req.expert, s, str(root)))
+                    done(_collect_in_worker(env, req.expert, s, str(root), req.mixed))
             finally:
                 env.close()
         elif todo:
@@ -352,7 +440,7 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             from emts.envs.vector import ProcessVectorEnv
 
             with ProcessVectorEnv(partial(make_env, req.env.scenario, req.env), min(req.workers, len(todo))) as venv:
-                for k, ok, res in venv.map_unordered(_collect_in_worker, [(req.expert, s, str(root)) for s in todo]):
+                for k, ok, res in venv.map_unordered(_collect_in_worker, [(req.expert, s, str(root), req.mixed) for s in todo]):
                     if ok:
                         done(res)
                     else:

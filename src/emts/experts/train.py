@@ -46,6 +46,9 @@ class EncoderTrainConfig:
     val_share: float = param(0.2, "share of episodes held out for validation (split by episode)", low=0.0, high=0.9)
     oracle_starts: int = param(4, "gradient-descent starts per window for the best-latent oracle", low=1, high=64)
     oracle_steps: int = param(150, "Adam steps of the best-latent oracle", low=1, high=10000)
+    brake_weight: float = param(1.0, "loss weight of braking windows (mean throttle below brake_threshold): "
+                                "braking is 2-4 % of highway windows, so plain MSE barely learns it", low=0.0, high=1000.0)
+    brake_threshold: float = param(-0.1, "mean throttle below which a window counts as braking", low=-1.0, high=1.0)
     seed: int = param(0, "seed of initialisation and batching", low=0)
     threads: int = param(1, "torch CPU threads", low=1, high=256)
 
@@ -73,8 +76,12 @@ class Windows:
 
 
 def episode_windows(ep: dict, T: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Windows of an episode; in a mixed-control episode only those the expert drove throughout."""
     L = int(ep["length"])
     starts = np.arange(0, L - T + 1, stride)
+    if "expert_control" in ep and len(starts):
+        c = np.concatenate([[0], np.cumsum(np.asarray(ep["expert_control"], np.int64))])
+        starts = starts[c[starts + T] - c[starts] == T]
     acts = np.stack([ep["actions"][t:t + T] for t in starts]) if len(starts) else np.zeros((0, T, 2), np.float32)
     return ep["obs"][starts], ep["speed_mps"][starts], acts, starts
 
@@ -225,6 +232,12 @@ def evaluate_encoder(bank, decoder, train: Windows | None, val: Windows, cfg: En
     }
 
 
+def window_weights(w: Windows, cfg: EncoderTrainConfig) -> torch.Tensor:
+    """Loss weight per window ``[M]``: ``brake_weight`` for braking windows, 1 otherwise."""
+    braking = w.actions[..., 0].mean(-1) < cfg.brake_threshold
+    return torch.where(braking, torch.tensor(float(cfg.brake_weight)), torch.tensor(1.0))
+
+
 def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig, log_csv: str | Path | None = None,
                   progress: bool = True):
     """Fit a one-expert :class:`EncoderBank` with the decoder frozen; returns ``(bank, history)``.
@@ -247,6 +260,7 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
     total = cfg.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(k, total) / total)))
     g = torch.Generator().manual_seed(cfg.seed)
+    weights = window_weights(train, cfg)
     history: list[dict[str, float]] = []
     best_state, best_val = None, float("inf")
     bar = tqdm(range(cfg.epochs), desc="encoder", unit="epoch", disable=not progress, dynamic_ncols=True)
@@ -262,7 +276,9 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
                 dy, dx = (int(v) for v in torch.randint(-cfg.shift_px, cfg.shift_px + 1, (2,), generator=g))
                 obs = torch.roll(obs, (dy, dx), dims=(2, 3))
             z = bank(obs, train.speed[idx])[:, 0]
-            loss = (decoder.actions(z, train.speed[idx]) - train.actions[idx]).pow(2).mean()
+            per_window = (decoder.actions(z, train.speed[idx]) - train.actions[idx]).pow(2).mean((-1, -2))
+            w = weights[idx]
+            loss = (w * per_window).sum() / w.sum().clamp_min(1e-8)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

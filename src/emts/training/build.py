@@ -36,7 +36,7 @@ def build_parts(cfg: TrainConfig) -> Parts:
         if cfg.experts.source == "toy" and not cfg.is_toy:
             raise UserError("config key 'experts.source': the toy experts read the toy task's observation; "
                             "use auto, default or stand-in on MetaDrive")
-        experts = load_experts("toy" if cfg.is_toy else cfg.experts.source, cfg.toy, decoder)
+        experts = load_experts("toy" if cfg.is_toy else cfg.experts.source, cfg.toy, decoder, cfg.experts.encoders)
         if cfg.experts.weights and len(cfg.experts.weights) != int(experts.num_experts):
             raise UserError(f"config key 'experts.weights': {len(cfg.experts.weights)} weights for "
                             f"{experts.num_experts} experts")

@@ -206,9 +206,11 @@ def load_decoder(choice: str = "auto") -> SkillDecoder:
         return RampControlDecoder(steer_scale=METADRIVE_STEER_SCALE)
 
 
-def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | None = None) -> ExpertEnsembleLike:
+def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | None = None,
+                 paths: tuple[str, ...] = ()) -> ExpertEnsembleLike:
     """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``; ``toy``.
 
+    ``paths``: encoder checkpoints to use instead of the shipped ones (``auto`` / ``default``).
     The stand-in's latents are fitted to ``decoder`` (see :class:`ConstantExperts`)."""
     if choice == "toy":
         from emts.training.toy import ToyExperts
@@ -224,6 +226,14 @@ def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | Non
                             "use --experts.source stand-in") from None
         _warn("experts: emts.experts.encoder is not installed, using the stand-in constant experts")
         return ConstantExperts(decoder)
+    if paths:
+        from pathlib import Path
+
+        missing = [p for p in paths if not Path(p).is_file()]
+        if missing:
+            raise UserError(f"config key 'experts.encoders': no encoder checkpoint at {', '.join(missing)}; "
+                            "train one with `emts experts train`")
+        return ExpertEnsemble.load(list(paths))
     try:
         return ExpertEnsemble.load_default()
     except (UserError, FileNotFoundError) as exc:

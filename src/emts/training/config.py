@@ -68,6 +68,8 @@ class ExpertConfig:
     source: str = param("auto", "auto: the shipped ExpertEnsemble if installed, else the stand-in; "
                         "default | stand-in | toy (the toy task's built-in experts)",
                         choices=("auto", "default", "stand-in", "toy"))
+    encoders: tuple[str, ...] = param(None, "expert encoder checkpoints (.safetensors) for source auto/default "
+                                      "(empty = the three shipped ones)", default_factory=tuple)
     alpha: ExpertMixSchedule = section(ExpertMixSchedule, "root sampling mixture weight alpha")
     gamma: PriorBoostSchedule = section(PriorBoostSchedule, "root prior boost gamma")
     prior_correction: str = param(
