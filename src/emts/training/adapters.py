@@ -56,6 +56,7 @@ class RootParams(NamedTuple):
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
     expert_children: bool = False  # the first N root children are the experts' latents themselves
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
+    primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
 
 
 class RootChildren(NamedTuple):
@@ -192,6 +193,8 @@ class LatentSkillAdapter(_ContinuousAdapter):
             log_f = log_f + log_jac
             log_e = log_e + log_jac[:, None, :]
         logits = root_prior(log_f, log_e, params)
+        if params.primitive_children and params.primitive_prior_share > 0.0 and (source == -2).any():
+            logits = reserve_prior_mass(logits, source == -2, params.primitive_prior_share)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
@@ -211,6 +214,31 @@ class LatentSkillAdapter(_ContinuousAdapter):
         # acting needs the actions only: skip the decoder's state rollout when it offers that
         actions = self._actions(z, v0) if self._actions is not None else self.decoder.decode(z, v0)[0]
         return actions.numpy().astype(np.float64)
+
+
+def reserve_prior_mass(logits: np.ndarray, reserved: np.ndarray, share: float) -> np.ndarray:
+    """Prior logits [B, K] in which the ``reserved`` children [B, K] bool share ``share`` of the
+    mass equally and the others keep their relative prior, scaled to ``1 - share``.
+
+    Why: a primitive such as a hard brake sits where neither f nor any expert puts density, so
+    under ``P_adj`` its prior is ~0 and pUCT never visits it, however well the model values it.
+    """
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"the reserved prior share must lie in [0, 1), got {share}")
+    logits = np.asarray(logits, dtype=np.float64)
+    reserved = np.asarray(reserved, dtype=bool)
+    out = np.empty_like(logits)
+    for b in range(logits.shape[0]):
+        r = reserved[b]
+        m = int(r.sum())
+        if m == 0 or m == logits.shape[1]:
+            out[b] = logits[b]
+            continue
+        rest = logits[b, ~r]
+        rest = rest - (rest.max() + np.log(np.exp(rest - rest.max()).sum()))  # log-normalise
+        out[b, ~r] = np.log1p(-share) + rest
+        out[b, r] = np.log(share / m) if share > 0 else -np.inf
+    return out
 
 
 def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -> np.ndarray:

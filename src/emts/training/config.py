@@ -89,6 +89,9 @@ class ExpertConfig:
                                     "(hard brake, hold, brake, accelerate, in that order; M <= 4): in the shipped "
                                     "skill space the experts and f never propose braking (docs/training.md)",
                                     low=0, high=4)
+    primitive_prior_share: float = param(0.0, "root prior mass the primitive children share equally (the others keep "
+                                         "their P_adj, scaled to the rest); 0 = P_adj for them too, which is ~0: f and "
+                                         "the experts put no density on braking, so pUCT never visits them", low=0.0, high=0.9)
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
     weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
