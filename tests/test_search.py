@@ -482,3 +482,27 @@ def test_bench_cli_prints_json():
     bench.register_bench(parser.add_subparsers(dest="cmd"))
     args = parser.parse_args(["search", "--batch", "3", "--json"])
     assert args.batch == 3 and args.json and callable(args.func)
+
+
+def test_reserved_prior_mass_lets_pUCT_find_a_child_that_P_adj_ignores():
+    """A hard-brake primitive has P_adj ~ 0 (no density of f or the experts there): pUCT never
+    visits it even when it pays most. Reserving it a share of the prior mass fixes that."""
+    from emts.training.adapters import reserve_prior_mass
+
+    logits = np.log(np.array([[0.3, 0.3, 0.2, 0.2 - 1e-12, 1e-12]]))  # the last child: P_adj ~ 0
+    reserved = np.array([[False, False, False, False, True]])
+    got = reserve_prior_mass(logits, reserved, 0.2)
+    p = np.exp(got[0])
+    np.testing.assert_allclose(p, [0.24, 0.24, 0.16, 0.16, 0.2], atol=1e-9)  # the rest keep their ratios
+    two = reserve_prior_mass(np.zeros((2, 4)), np.array([[1, 1, 0, 0], [0, 0, 0, 0]], bool), 0.5)
+    np.testing.assert_allclose(np.exp(two[0]), [0.25] * 4)
+    np.testing.assert_array_equal(two[1], 0.0)  # nothing reserved: unchanged
+    with pytest.raises(ValueError):
+        reserve_prior_mass(logits, reserved, 1.0)
+    rewards = [0.5, 0.4, 0.3, 0.2, 1.0]
+    root, fn = bandit(rewards, prior_logits=logits[0])
+    plain = search(root, fn, settings(5, 100), RNG(0))
+    assert plain.visit_counts[0, 4] == 0 and select_action(plain)[0] == 0
+    root, fn = bandit(rewards, prior_logits=got[0])
+    fixed = search(root, fn, settings(5, 100), RNG(0))
+    assert select_action(fixed)[0] == 4 and fixed.visit_counts[0, 4] > 50

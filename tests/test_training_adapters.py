@@ -253,6 +253,15 @@ def test_primitive_children_fill_the_last_root_slots(expert_children, m):
     if expert_children:
         np.testing.assert_array_equal(kids.source[:, :2], [[0, 1], [0, 1]])
     assert (kids.source[:, :-m] != -2).all() and np.isfinite(kids.prior_logits).all()
+    # with a reserved share the primitives hold exactly that mass, the others keep their ratios
+    with torch.inference_mode():
+        shared = adapter.root_children(net, out, obs, speeds, 8, torch.Generator().manual_seed(0),
+                                       np.random.default_rng(0), params._replace(primitive_prior_share=0.25))
+    np.testing.assert_array_equal(shared.actions, kids.actions)
+    p, q = (np.exp(x - x.max(1, keepdims=True)) for x in (shared.prior_logits, kids.prior_logits))
+    p, q = p / p.sum(1, keepdims=True), q / q.sum(1, keepdims=True)
+    np.testing.assert_allclose(p[:, -m:], 0.25 / m)
+    np.testing.assert_allclose(p[:, :-m] / p[:, :-m].sum(1, keepdims=True), q[:, :-m] / q[:, :-m].sum(1, keepdims=True))
 
 
 @pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
