@@ -1,6 +1,6 @@
 # The highway run with the DAgger-trained expert encoders (session 5): configs/emts_highway.yaml
-# with experts.encoders and experts.primitive_prior_share set; docs/training.md, "Session 5".
-#   emts train --config configs/emts_highway_dagger.yaml --out runs/emts_highway_v8
+# with experts.encoders, experts.primitive_prior_share and search.unvisited_value set; docs/training.md, "Session 5".
+#   emts train --config configs/emts_highway_dagger.yaml --out runs/emts_highway_v9
 algo: emts
 scenario: highway
 env_steps: 100000
@@ -19,6 +19,8 @@ experts:
   normalize_prior_terms: true   # raw densities let a sharp f take all the prior mass
   primitive_children: 4         # straight brake / hold / brake / accelerate children
   primitive_prior_share: 0.2    # ... with a fifth of the root prior: under P_adj they get ~0 and are never visited
+search:
+  unvisited_value: parent       # an unvisited child scores its parent's value, not the tree's minimum (Q = 0)
 temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
 learner:
   replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
