@@ -237,6 +237,20 @@ def test_primitive_latents_decode_to_straight_speed_profiles():
     assert np.abs(lat[:, :, 1:]).max() < 0.03
     acts = adapter.env_actions(lat[0], np.zeros(4))
     np.testing.assert_allclose(acts[:, :, 0].mean(1), TARGET_THROTTLES, atol=0.1)
+    # other targets (a gentle brake): the adapter builds and caches one table per target set
+    gentle = adapter.primitives((-0.15, 0.3))
+    assert gentle is adapter.primitives((-0.15, 0.3)) and gentle is not adapter.primitives()
+    np.testing.assert_allclose(gentle.latents(np.array([5.0]))[0, :, 0], [-0.15, 0.3], atol=0.1)
+
+
+def test_primitive_throttles_are_validated():
+    from emts.config import from_dict
+    from emts.errors import UserError
+    from emts.training.config import TrainConfig
+
+    for bad in ([], [-1.5], [0.1] * 5):
+        with pytest.raises(UserError, match="primitive_throttles"):
+            from_dict(TrainConfig, {"experts": {"primitive_throttles": bad}}).validate()
 
 
 @pytest.mark.parametrize("expert_children, m", [(False, 3), (True, 4)])

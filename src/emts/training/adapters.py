@@ -57,6 +57,7 @@ class RootParams(NamedTuple):
     expert_children: bool = False  # the first N root children are the experts' latents themselves
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
+    primitive_throttles: tuple[float, ...] = (-0.8, 0.0, -0.4, 0.5)  # target mean throttle of each primitive
 
 
 class RootChildren(NamedTuple):
@@ -178,7 +179,7 @@ class LatentSkillAdapter(_ContinuousAdapter):
             source = source.copy()
             source[:, :n] = np.arange(n)
         if params.primitive_children:
-            table = self.primitives()
+            table = self.primitives(tuple(params.primitive_throttles))
             m = min(int(params.primitive_children), table.num_primitives, k - (int(latents.shape[1]) if params.expert_children else 0))
             if m > 0:
                 z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
@@ -199,14 +200,17 @@ class LatentSkillAdapter(_ContinuousAdapter):
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
 
-    def primitives(self):
-        """The primitive-latent table of this decoder (built on first use, 1-8 s on the shared
-        machine; deterministic)."""
-        if getattr(self, "_primitives", None) is None:
-            from emts.training.primitives import PrimitiveLatents
+    def primitives(self, throttles: tuple[float, ...] | None = None):
+        """The primitive-latent table of this decoder for these target throttles (default:
+        ``primitives.TARGET_THROTTLES``); built on first use, 1-8 s on the shared machine;
+        deterministic."""
+        from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
 
-            self._primitives = PrimitiveLatents(self.env_actions, self.action_width)
-        return self._primitives
+        key = tuple(float(t) for t in (throttles or TARGET_THROTTLES))
+        cache = self.__dict__.setdefault("_primitive_tables", {})
+        if key not in cache:
+            cache[key] = PrimitiveLatents(self.env_actions, self.action_width, throttles=key)
+        return cache[key]
 
     def env_actions(self, chosen, speeds):
         z = torch.from_numpy(np.ascontiguousarray(chosen, dtype=np.float32))

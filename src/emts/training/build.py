@@ -114,7 +114,8 @@ def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:
     return RootParams(alpha=e.alpha.value(env_steps), gamma=e.gamma.value(env_steps), prior_correction=e.prior_correction,
                       normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
                       density_space=e.density_space, expert_children=e.expert_children,
-                      primitive_children=e.primitive_children, primitive_prior_share=e.primitive_prior_share)
+                      primitive_children=e.primitive_children, primitive_prior_share=e.primitive_prior_share,
+                      primitive_throttles=tuple(e.primitive_throttles))
 
 
 def new_network(cfg: TrainConfig, parts: Parts, seed: int) -> MuZeroNet:

@@ -26,18 +26,20 @@ STEER_WEIGHT = 5.0  # cost per unit of max |steer| against per unit of throttle 
 
 
 class PrimitiveLatents:
-    """``latents(speeds [B]) -> [B, M, d]`` for the M = len(TARGET_THROTTLES) straight primitives."""
+    """``latents(speeds [B]) -> [B, M, d]`` for the M = len(throttles) straight primitives."""
 
     def __init__(self, actions_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], latent_dim: int,
-                 max_speed: float = 23.0, speed_step: float = 1.0, candidates: int = 20_000, seed: int = 0):
-        """``actions_fn(z [n, d] float32, speeds [n]) -> actions [n, T, 2]`` (the skill decoder)."""
+                 max_speed: float = 23.0, speed_step: float = 1.0, candidates: int = 20_000, seed: int = 0,
+                 throttles: tuple[float, ...] = TARGET_THROTTLES):
+        """``actions_fn(z [n, d] float32, speeds [n]) -> actions [n, T, 2]`` (the skill decoder);
+        ``throttles``: the target mean throttle of each primitive, in the order children are filled."""
         rng = np.random.default_rng(seed)
         z = rng.uniform(-ATANH_CLIP, ATANH_CLIP, (candidates, latent_dim)).astype(np.float32)
         self.speeds = np.arange(0.0, max_speed + 1e-9, speed_step)
-        m = len(TARGET_THROTTLES)
+        m = len(throttles)
         self.table = np.zeros((len(self.speeds), m, latent_dim), np.float32)  # [S, M, d]
         self.achieved = np.zeros((len(self.speeds), m, 2))  # [S, M, (mean throttle, max |steer|)]
-        targets = np.asarray(TARGET_THROTTLES)
+        targets = np.asarray(throttles, dtype=np.float64)
         for i, v in enumerate(self.speeds):
             acts = np.asarray(actions_fn(z, np.full(candidates, v)))
             thr = acts[:, :, 0].mean(1)
