@@ -34,6 +34,7 @@ from torch import Tensor
 
 from emts.networks.distributions import ATANH_CLIP, safe_atanh, tanh_log_det
 from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
+from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
 from emts.search import (
     emts_root_prior,
     emts_root_sampling_log_density,
@@ -57,7 +58,7 @@ class RootParams(NamedTuple):
     expert_children: bool = False  # the first N root children are the experts' latents themselves
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
-    primitive_throttles: tuple[float, ...] = (-0.8, 0.0, -0.4, 0.5)  # target mean throttle of each primitive
+    primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
 
 
 class RootChildren(NamedTuple):
@@ -179,7 +180,7 @@ class LatentSkillAdapter(_ContinuousAdapter):
             source = source.copy()
             source[:, :n] = np.arange(n)
         if params.primitive_children:
-            table = self.primitives(tuple(params.primitive_throttles))
+            table = self.primitives(params.primitive_throttles)
             m = min(int(params.primitive_children), table.num_primitives, k - (int(latents.shape[1]) if params.expert_children else 0))
             if m > 0:
                 z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
@@ -194,19 +195,16 @@ class LatentSkillAdapter(_ContinuousAdapter):
             log_f = log_f + log_jac
             log_e = log_e + log_jac[:, None, :]
         logits = root_prior(log_f, log_e, params)
-        if params.primitive_children and params.primitive_prior_share > 0.0 and (source == -2).any():
+        if params.primitive_children and params.primitive_prior_share > 0.0:
             logits = reserve_prior_mass(logits, source == -2, params.primitive_prior_share)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
 
-    def primitives(self, throttles: tuple[float, ...] | None = None):
-        """The primitive-latent table of this decoder for these target throttles (default:
-        ``primitives.TARGET_THROTTLES``); built on first use, 1-8 s on the shared machine;
-        deterministic."""
-        from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
-
-        key = tuple(float(t) for t in (throttles or TARGET_THROTTLES))
+    def primitives(self, throttles: tuple[float, ...] = TARGET_THROTTLES):
+        """The primitive-latent table of this decoder for these target throttles; built on first
+        use per target set, 1-8 s on the shared machine; deterministic."""
+        key = tuple(float(t) for t in throttles)
         cache = self.__dict__.setdefault("_primitive_tables", {})
         if key not in cache:
             cache[key] = PrimitiveLatents(self.env_actions, self.action_width, throttles=key)
@@ -231,18 +229,14 @@ def reserve_prior_mass(logits: np.ndarray, reserved: np.ndarray, share: float) -
         raise ValueError(f"the reserved prior share must lie in [0, 1), got {share}")
     logits = np.asarray(logits, dtype=np.float64)
     reserved = np.asarray(reserved, dtype=bool)
-    out = np.empty_like(logits)
-    for b in range(logits.shape[0]):
-        r = reserved[b]
-        m = int(r.sum())
-        if m == 0 or m == logits.shape[1]:
-            out[b] = logits[b]
-            continue
-        rest = logits[b, ~r]
-        rest = rest - (rest.max() + np.log(np.exp(rest - rest.max()).sum()))  # log-normalise
-        out[b, ~r] = np.log1p(-share) + rest
-        out[b, r] = np.log(share / m) if share > 0 else -np.inf
-    return out
+    m = reserved.sum(axis=1, keepdims=True)  # [B, 1]
+    rest = np.where(reserved, -np.inf, logits)
+    top = rest.max(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):  # rows with nothing (or everything) reserved are kept below
+        log_norm = top + np.log(np.exp(rest - top).sum(axis=1, keepdims=True))
+        out = np.where(reserved, np.log(share / np.maximum(m, 1)), np.log1p(-share) + logits - log_norm)
+    keep = (m == 0) | (m == logits.shape[1])
+    return np.where(keep, logits, out)
 
 
 def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -> np.ndarray:

@@ -16,6 +16,7 @@ from emts.envs.config import EnvConfig
 from emts.errors import UserError
 from emts.networks.muzero import NetworkConfig
 from emts.training.names import ALGOS, TRAIN_SCENARIOS
+from emts.training.primitives import TARGET_THROTTLES
 from emts.training.schedules import Schedule
 
 
@@ -90,7 +91,7 @@ class ExpertConfig:
                                     "skill space the experts and f never propose braking (docs/training.md)",
                                     low=0, high=4)
     primitive_throttles: tuple[float, ...] = param(None, "target mean throttle of each primitive child, in the order "
-                                                   "they fill the last slots", default_factory=lambda: (-0.8, 0.0, -0.4, 0.5))
+                                                   "they fill the last slots", default_factory=lambda: TARGET_THROTTLES)
     primitive_prior_share: float = param(0.0, "root prior mass the primitive children share equally (the others keep "
                                          "their P_adj, scaled to the rest); 0 = P_adj for them too, which is ~0: f and "
                                          "the experts put no density on braking, so pUCT never visits them", low=0.0, high=0.9)
@@ -243,10 +244,8 @@ class TrainConfig:
         if self.experts.weights and any(w < 0 for w in self.experts.weights):
             raise UserError("config key 'experts.weights': weights must be non-negative")
         t = self.experts.primitive_throttles
-        if not t or any(not -1.0 <= x <= 1.0 for x in t):
+        if not 1 <= len(t) <= 4 or any(not -1.0 <= x <= 1.0 for x in t):
             raise UserError(f"config key 'experts.primitive_throttles': {list(t)} must be 1-4 mean throttles in [-1, 1]")
-        if len(t) > 4:
-            raise UserError(f"config key 'experts.primitive_throttles': {len(t)} throttles; at most 4 primitive children")
 
     @property
     def is_toy(self) -> bool:
