@@ -1,4 +1,4 @@
-"""``emts evaluate``, ``emts report`` and ``emts bench env``."""
+"""``emts evaluate``, ``emts report``, ``emts limits`` and ``emts bench env``."""
 
 from __future__ import annotations
 
@@ -81,6 +81,42 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_limits(args) -> int:
+    """Drive the held-out seeds without a time limit; report success under each candidate limit."""
+    from dataclasses import replace
+
+    from emts.cli import print_result
+    from emts.errors import UserError
+    from emts.evaluation.evaluate import EvalRequest, evaluate
+    from emts.evaluation.limits import limit_table, markdown
+    from emts.utils.io import atomic_write_json, atomic_write_text
+
+    if args.episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if not args.kmh or min(args.kmh) <= 0:
+        raise UserError("--kmh takes one or more positive speeds, e.g. --kmh 15 20 25")
+    cfg = replace(load_env_config(args, args.scenario), time_limit=args.max_steps)
+    results = {}
+    for policy in args.policies:
+        _, results[policy] = evaluate(EvalRequest(cfg, policy, args.episodes, args.seed, args.workers))
+    table = limit_table(results, cfg, args.kmh)
+    md = markdown(table, args.kmh)
+    if args.out:
+        from emts.utils.run_info import write_run_info
+
+        out = Path(args.out)
+        atomic_write_json(out / "limits.json", {"scenario": cfg.scenario, "max_steps": args.max_steps, "table": table,
+                                                "episodes": {p: [r._asdict() for r in rs] for p, rs in results.items()}})
+        atomic_write_text(out / "limits.md", md + "\n")
+        write_run_info(out, cfg, args.seed, policies=args.policies, episodes=args.episodes)
+    if args.json:
+        print_result({"scenario": cfg.scenario, "episodes": args.episodes, "table": table}, True)
+    else:
+        print(f"success rate at each limit (route / mean speed), {args.episodes} held-out episodes on {cfg.scenario}:")
+        print(md)
+    return 0
+
+
 def cmd_bench_env(args) -> int:
     from emts.cli import print_result
     from emts.evaluation.bench_env import bench_env
@@ -115,6 +151,23 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/report")
     _add_env_flags(p)
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("limits", help="success of drivers under candidate time limits (calibrates the passing limit)",
+                       description="Drive held-out seeds with no effective time limit and report, for each minimum "
+                                   "mean speed in --kmh, the share of episodes that would have succeeded under it.")
+    p.add_argument("--scenario", required=True, help="highway, roundabout or intersection")
+    p.add_argument("--policies", nargs="+", default=["idm", "expert-cruise", "expert-normal", "expert-aggressive"],
+                   help="built-in drivers, encoder:PATH or trained runs")
+    p.add_argument("--kmh", nargs="+", type=float, default=[15.0, 18.0, 20.0, 22.0, 25.0],
+                   help="candidate minimum mean speeds over the route [km/h]")
+    p.add_argument("--episodes", type=int, default=24, help="episodes (held-out seeds) per policy")
+    p.add_argument("--max-steps", type=int, default=3000, help="the effective no-limit cap [steps of 0.1 s]")
+    p.add_argument("--seed", type=int, default=0, help="offset into the held-out seed range")
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--out", default=None, help="directory for limits.json, limits.md and run_info.json")
+    _add_env_flags(p)
+    p.set_defaults(func=cmd_limits)
 
 
 def register_bench(bench) -> None:

@@ -24,11 +24,13 @@ class EpisodeResult(NamedTuple):
     steps: int
     decisions: int
     mean_speed_kmh: float
+    route_length_m: float = 0.0  # the route's length (what the time limit is computed from)
 
 
 def run_episode(env, agent, seed: int) -> EpisodeResult:
     """One episode; the agent returns an action [2] or a skill [T, 2] each decision."""
     obs, info = env.reset(seed=seed)
+    route_length_m = float(info.get("route_length_m", 0.0))
     agent.reset(env, seed)
     steps = decisions = 0
     ret = 0.0
@@ -48,7 +50,8 @@ def run_episode(env, agent, seed: int) -> EpisodeResult:
         if term or trunc:
             break
     return EpisodeResult(seed, info["task"], info["success"], info["route_completion"], info["crash"],
-                         info["out_of_road"], info["timeout"], ret, steps, decisions, speed_sum / max(steps, 1))
+                         info["out_of_road"], info["timeout"], ret, steps, decisions, speed_sum / max(steps, 1),
+                         route_length_m)
 
 
 _WORKER_AGENTS: dict[tuple, Any] = {}

@@ -1,0 +1,57 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from emts.envs.config import EnvConfig
+from emts.evaluation.evaluate import EpisodeResult
+from emts.evaluation.limits import limit_table, markdown, successes_within
+
+
+def episode(success=True, steps=360, route=200.0, crash=False):
+    return EpisodeResult(seed=0, task="straight", success=success, route_completion=1.0 if success else 0.5,
+                         crash=crash, out_of_road=False, timeout=False, episode_return=0.0, steps=steps,
+                         decisions=steps // 10, mean_speed_kmh=0.0, route_length_m=route)
+
+
+@pytest.mark.parametrize("steps, kmh, counted", [
+    (360, 20.0, True),    # 200 m at 20 km/h = 36.0 s = 360 steps: exactly on the limit
+    (361, 20.0, False),
+    (288, 25.0, True),    # 200 m / (25 / 3.6 m/s) = 28.8 s
+    (289, 25.0, False),
+])
+def test_success_counts_against_route_over_mean_speed(steps, kmh, counted):
+    assert successes_within([episode(steps=steps)], EnvConfig(time_limit=3000), kmh) == int(counted)
+
+
+def test_limit_table_ignores_failures_and_falls_with_the_limit():
+    results = {"a": [episode(steps=300), episode(steps=500), episode(success=False, crash=True, steps=100)]}
+    table = limit_table(results, EnvConfig(time_limit=3000), [10.0, 20.0, 25.0])
+    row = table["a"]
+    assert row["episodes"] == 3 and row["finished"] == 2 and row["crash"] == 1
+    # 10 km/h allows 720 steps (both finishes), 20 km/h 360 (one), 25 km/h 288 (none)
+    assert row["success_at_kmh"] == {"10": pytest.approx(2 / 3), "20": pytest.approx(1 / 3), "25": 0.0}
+    assert "| a | 2/3 | 0.67 | 0.33 | 0.00 |" in markdown(table, [10.0, 20.0, 25.0])
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "emts.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_limits_command_real_episode(tmp_path):
+    r = run("limits", "--scenario", "highway", "--policies", "constant", "--episodes", "1", "--max-steps", "40",
+            "--kmh", "20", "25", "--workers", "1", "--json", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    row = out["table"]["constant"]
+    assert row["episodes"] == 1 and set(row["success_at_kmh"]) == {"20", "25"}
+    saved = json.loads((tmp_path / "limits.json").read_text())
+    (ep,) = saved["episodes"]["constant"]
+    assert ep["steps"] <= 40 and 100.0 < ep["route_length_m"] < 1000.0  # the highway route is about 270 m
+    assert (tmp_path / "limits.md").read_text().startswith("| policy |")
+
+
+def test_limits_rejects_bad_speeds():
+    r = run("limits", "--scenario", "highway", "--kmh", "0")
+    assert r.returncode != 0 and "--kmh" in r.stderr and "Traceback" not in r.stderr
