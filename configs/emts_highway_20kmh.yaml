@@ -1,6 +1,6 @@
 # Session 6: the highway at the recalibrated passing limit (20 km/h mean over the route) with a
 # MuZero-length horizon and a firmer crash penalty (docs/training.md, "Session 6").
-# At 25 km/h even the overtaking expert (expert-aggressive) times out in 12 of the 17 routes it
+# At 25 km/h even the overtaking expert (expert-aggressive) times out in 11 of the 17 routes it
 # finishes; at 20 km/h the lane-keeping follower (expert-cruise) still times out in 16 of its 21
 # finishes while the overtaker succeeds in 12 of 24 (README, "Time limits").
 #   emts train --config configs/emts_highway_20kmh.yaml --out runs/emts_highway_20kmh
