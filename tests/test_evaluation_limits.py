@@ -55,3 +55,39 @@ def test_limits_command_real_episode(tmp_path):
 def test_limits_rejects_bad_speeds():
     r = run("limits", "--scenario", "highway", "--kmh", "0")
     assert r.returncode != 0 and "--kmh" in r.stderr and "Traceback" not in r.stderr
+
+
+class _ScriptedEnv:
+    """Speeds after each step follow a script; the episode ends after the last one."""
+
+    def __init__(self, speeds_kmh):
+        self.speeds = list(speeds_kmh)
+
+    def reset(self, seed=None):
+        self.t = 0
+        return 0, {"speed_mps": 0.0, "route_length_m": 250.0}
+
+    def step(self, action):
+        v = self.speeds[self.t]
+        self.t += 1
+        done = self.t == len(self.speeds)
+        info = {"speed_kmh": v, "task": "straight", "success": False, "route_completion": 0.1, "crash": False,
+                "out_of_road": False, "timeout": done}
+        return 0, 0.0, False, done, info
+
+
+class _OneStepAgent:
+    def reset(self, env, seed):
+        pass
+
+    def act(self, obs, env):
+        return [0.0, 0.0]
+
+
+def test_stopped_decisions_count_standing_starts_after_the_first():
+    from emts.evaluation.evaluate import run_episode, summarize
+
+    r = run_episode(_ScriptedEnv([0.0, 1.5, 10.0, 0.0, 30.0]), _OneStepAgent(), seed=0)
+    # decisions 2-5 start at 0.0, 1.5, 10.0 and 0.0 km/h: three of them standing
+    assert r.decisions == 5 and r.stopped_decisions == 3 and r.route_length_m == 250.0
+    assert summarize([r, r], 1.0)["stopped_share"] == pytest.approx(6 / 8)

@@ -47,7 +47,7 @@ def cmd_evaluate(args) -> int:
         atomic_write_json(out / "evaluation.json", {"summary": summary, "episodes": [r._asdict() for r in results]})
         write_run_info(out, cfg, args.seed, policy=args.policy)
     print_result(summary, args.json, ["scenario", "policy", "episodes", "success_rate", "completion_rate", "crash_rate",
-                                      "out_of_road_rate", "timeout_rate", "mean_return", "mean_speed_kmh",
+                                      "out_of_road_rate", "timeout_rate", "mean_return", "mean_speed_kmh", "stopped_share",
                                       "env_steps", "steps_per_second"])
     return 0
 

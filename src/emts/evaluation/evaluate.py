@@ -25,6 +25,10 @@ class EpisodeResult(NamedTuple):
     decisions: int
     mean_speed_kmh: float
     route_length_m: float = 0.0  # the route's length (what the time limit is computed from)
+    stopped_decisions: int = 0  # decisions taken while standing (< STOPPED_KMH), the first one excluded
+
+
+STOPPED_KMH = 2.0  # below this the car counts as standing
 
 
 def run_episode(env, agent, seed: int) -> EpisodeResult:
@@ -35,9 +39,12 @@ def run_episode(env, agent, seed: int) -> EpisodeResult:
     steps = decisions = 0
     ret = 0.0
     speed_sum = 0.0
+    stopped = 0
+    speed_kmh = 3.6 * float(info.get("speed_mps", 0.0))
     while True:
         a = np.asarray(agent.act(obs, env))
         decisions += 1
+        stopped += int(decisions > 1 and speed_kmh < STOPPED_KMH)
         if a.ndim == 2:
             s = execute_skill(env, a)
             obs, r, term, trunc, info, n = s.obs, s.reward, s.terminated, s.truncated, s.info, s.steps
@@ -47,11 +54,12 @@ def run_episode(env, agent, seed: int) -> EpisodeResult:
         steps += n
         ret += r
         speed_sum += info["speed_kmh"] * n
+        speed_kmh = float(info["speed_kmh"])
         if term or trunc:
             break
     return EpisodeResult(seed, info["task"], info["success"], info["route_completion"], info["crash"],
                          info["out_of_road"], info["timeout"], ret, steps, decisions, speed_sum / max(steps, 1),
-                         route_length_m)
+                         route_length_m, stopped)
 
 
 _WORKER_AGENTS: dict[tuple, Any] = {}
@@ -86,6 +94,8 @@ def summarize(results: list[EpisodeResult], seconds: float) -> dict[str, Any]:
         "mean_return": mean("episode_return"),
         "mean_episode_steps": mean("steps"),
         "mean_speed_kmh": mean("mean_speed_kmh"),
+        # decisions taken standing still (after the first): a stalled agent, not one in a jam, when the road is free
+        "stopped_share": (sum(r.stopped_decisions for r in results) / max(sum(r.decisions - 1 for r in results), 1)),
         "env_steps": steps,
         "decisions": int(sum(r.decisions for r in results)),
         "seconds": seconds,
