@@ -91,3 +91,24 @@ def test_stopped_decisions_count_standing_starts_after_the_first():
     # decisions 2-5 start at 0.0, 1.5, 10.0 and 0.0 km/h: three of them standing
     assert r.decisions == 5 and r.stopped_decisions == 3 and r.route_length_m == 250.0
     assert summarize([r, r], 1.0)["stopped_share"] == pytest.approx(6 / 8)
+
+
+@pytest.mark.parametrize("speed, gap, stall", [
+    (0.0, None, True), (1.0, 25.0, True), (1.0, 15.0, False), (5.0, None, False),
+])
+def test_a_stall_is_standing_with_a_free_road(speed, gap, stall):
+    from emts.evaluation.trace import Decision, is_stall
+
+    assert is_stall(Decision(speed, gap, None, 0.0, 0.0)) == stall
+
+
+def test_trace_command_real_episode(tmp_path):
+    r = run("trace", "--scenario", "highway", "--policy", "constant", "--episodes", "1", "--env.time_limit", "30",
+            "--json", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["episodes"] == 1 and summary["ends"]["timeout"] == 1 and summary["decisions"] == 30
+    (ep,) = json.loads((tmp_path / "trace.json").read_text())["episodes"]
+    speeds = [d["speed_kmh"] for d in ep["decisions"]]
+    assert speeds[0] < 1.0 and speeds[-1] > speeds[0] + 5  # half throttle from standstill accelerates
+    assert all(d["throttle"] == pytest.approx(0.5) for d in ep["decisions"])

@@ -1,4 +1,4 @@
-"""``emts evaluate``, ``emts report``, ``emts limits`` and ``emts bench env``."""
+"""``emts evaluate``, ``emts report``, ``emts limits``, ``emts trace`` and ``emts bench env``."""
 
 from __future__ import annotations
 
@@ -117,6 +117,42 @@ def cmd_limits(args) -> int:
     return 0
 
 
+def cmd_trace(args) -> int:
+    """Drive held-out seeds in this process and print how each episode went, decision by decision."""
+    import json
+
+    from emts.envs.scenarios import make_env
+    from emts.errors import UserError
+    from emts.evaluation.agents import make_agent
+    from emts.evaluation.evaluate import eval_seeds
+    from emts.evaluation.trace import summarize_traces, trace_episode
+    from emts.utils.io import atomic_write_json
+
+    if args.episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    cfg = load_env_config(args, args.scenario)
+    agent = make_agent(args.policy, tuple(args.agent or ()))
+    env = make_env(cfg.scenario, config=cfg)
+    episodes = []
+    try:
+        for seed in eval_seeds(cfg, args.episodes, args.seed):
+            ep = trace_episode(env, agent, seed)
+            episodes.append(ep)
+            if not args.json:
+                steps = " ".join(f"{d['speed_kmh']:.0f}/{'-' if d['front_gap_m'] is None else round(d['front_gap_m'])}"
+                                 f"/{d['throttle']:+.1f}" for d in ep["decisions"])
+                print(f"seed {seed}: {ep['end']} at completion {ep['route_completion']:.2f}, "
+                      f"stall {ep['stall_share']:.2f}{', near: ' + str(ep['crash_neighbours']) if ep['end'] == 'crash' else ''}")
+                print(f"  km/h / front gap m / throttle: {steps}")
+    finally:
+        env.close()
+    summary = summarize_traces(episodes)
+    if args.out:
+        atomic_write_json(Path(args.out) / "trace.json", {"policy": args.policy, "summary": summary, "episodes": episodes})
+    print(json.dumps(summary, sort_keys=True) if args.json else f"summary: {json.dumps(summary, sort_keys=True)}")
+    return 0
+
+
 def cmd_bench_env(args) -> int:
     from emts.cli import print_result
     from emts.evaluation.bench_env import bench_env
@@ -168,6 +204,21 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="directory for limits.json, limits.md and run_info.json")
     _add_env_flags(p)
     p.set_defaults(func=cmd_limits)
+
+    p = sub.add_parser("trace", help="how a policy drives: speed, gap ahead and throttle per decision; stalls; crashes",
+                       description="Drive held-out seeds in this process and print each episode decision by decision: "
+                                   "speed, the gap to the car ahead in the lane, the throttle; the share of stalls "
+                                   "(standing with a free road) and the cars next to a crash.")
+    p.add_argument("--scenario", required=True, help="highway, roundabout or intersection")
+    p.add_argument("--policy", required=True, help="a built-in driver, encoder:PATH, or a run dir/checkpoint")
+    p.add_argument("--episodes", type=int, default=8, help="episodes (held-out seeds)")
+    p.add_argument("--seed", type=int, default=0, help="offset into the held-out seed range")
+    p.add_argument("--agent", action="append", metavar="SECTION.KEY=VALUE",
+                   help="change a trained run's search or expert setting (as in emts evaluate; repeatable)")
+    p.add_argument("--json", action="store_true", help="print only the summary, as one JSON object")
+    p.add_argument("--out", default=None, help="directory for trace.json (every decision of every episode)")
+    _add_env_flags(p)
+    p.set_defaults(func=cmd_trace)
 
 
 def register_bench(bench) -> None:

@@ -1,0 +1,91 @@
+"""``emts trace``: how a policy drives, decision by decision, and how its episodes end.
+
+For each decision: the ego speed, the nearest car ahead in the ego's lane (gap and speed,
+from MetaDrive's traffic manager: privileged, for diagnosis only) and the mean throttle and
+steer of the executed actions. A decision *stalls* when the car stands (< ``STOPPED_KMH``)
+with no car within ``FREE_ROAD_M`` ahead in its lane. A crash lists the cars within 8 m
+(longitudinal and lateral offset in the ego frame, speed).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Optional
+
+import numpy as np
+
+from emts.evaluation.evaluate import STOPPED_KMH
+
+FREE_ROAD_M = 20.0
+
+
+class Decision(NamedTuple):
+    speed_kmh: float
+    front_gap_m: Optional[float]  # nearest car ahead in the ego's lane (None: none on the map)
+    front_speed_kmh: Optional[float]
+    throttle: float  # mean over the executed steps
+    steer: float
+
+
+def front_car(env) -> tuple[Optional[float], Optional[float]]:
+    """(gap along the ego's lane in m, its speed in km/h) of the nearest car ahead within 2 m of the lane centre."""
+    ego = env.vehicle
+    lane = ego.lane
+    s0, _ = lane.local_coordinates(ego.position)
+    best = (None, None)
+    for other in env.metadrive.engine.traffic_manager.vehicles:
+        if other is ego:
+            continue
+        s, lat = lane.local_coordinates(other.position)
+        if abs(lat) < 2.0 and s > s0 and (best[0] is None or s - s0 < best[0]):
+            best = (float(s - s0), float(other.speed_km_h))
+    return best
+
+
+def neighbours(env, radius_m: float = 8.0) -> list[tuple[float, float, float]]:
+    """(longitudinal m, lateral m, km/h) of the cars within ``radius_m`` of the ego, in its frame."""
+    ego = env.vehicle
+    h = np.asarray(ego.heading, dtype=np.float64)
+    out = []
+    for other in env.metadrive.engine.traffic_manager.vehicles:
+        if other is ego:
+            continue
+        d = np.asarray(other.position, dtype=np.float64) - np.asarray(ego.position, dtype=np.float64)
+        if np.linalg.norm(d) < radius_m:
+            out.append((round(float(d @ h), 1), round(float(d[1] * h[0] - d[0] * h[1]), 1), round(float(other.speed_km_h))))
+    return out
+
+
+def is_stall(d: Decision) -> bool:
+    return d.speed_kmh < STOPPED_KMH and (d.front_gap_m is None or d.front_gap_m > FREE_ROAD_M)
+
+
+def trace_episode(env, agent, seed: int) -> dict[str, Any]:
+    from emts.envs.skill import execute_skill
+
+    obs, _ = env.reset(seed=seed)
+    agent.reset(env, seed)
+    decisions: list[Decision] = []
+    while True:
+        a = np.asarray(agent.act(obs, env)).reshape(-1, 2)
+        gap, front_kmh = front_car(env)
+        decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()), float(a[:, 1].mean())))
+        step = execute_skill(env, a)
+        obs = step.obs
+        if step.terminated or step.truncated:
+            break
+    info = step.info
+    end = ("success" if info["success"] else "crash" if info["crash"] else "out_of_road" if info["out_of_road"]
+           else "timeout")
+    return {"seed": seed, "end": end, "route_completion": float(info["route_completion"]),
+            "decisions": [d._asdict() for d in decisions],
+            "stall_share": sum(map(is_stall, decisions)) / len(decisions),
+            "crash_neighbours": neighbours(env) if info["crash"] else []}
+
+
+def summarize_traces(episodes: list[dict]) -> dict[str, Any]:
+    n = sum(len(e["decisions"]) for e in episodes)
+    stalls = sum(e["stall_share"] * len(e["decisions"]) for e in episodes)
+    ends = [e["end"] for e in episodes]
+    return {"episodes": len(episodes), "decisions": n, "stall_share": stalls / max(n, 1),
+            "mean_speed_kmh": float(np.mean([d["speed_kmh"] for e in episodes for d in e["decisions"]])) if n else 0.0,
+            "ends": {k: ends.count(k) for k in ("success", "crash", "out_of_road", "timeout")}}
