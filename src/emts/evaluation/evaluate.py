@@ -94,7 +94,7 @@ def summarize(results: list[EpisodeResult], seconds: float) -> dict[str, Any]:
         "mean_return": mean("episode_return"),
         "mean_episode_steps": mean("steps"),
         "mean_speed_kmh": mean("mean_speed_kmh"),
-        # decisions taken standing still (after the first): a stalled agent, not one in a jam, when the road is free
+        # decisions taken standing still, after the first (emts trace tells a stall on a free road from a wait in a jam)
         "stopped_share": (sum(r.stopped_decisions for r in results) / max(sum(r.decisions - 1 for r in results), 1)),
         "env_steps": steps,
         "decisions": int(sum(r.decisions for r in results)),
