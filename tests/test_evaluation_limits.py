@@ -52,9 +52,14 @@ def test_limits_command_real_episode(tmp_path):
     assert (tmp_path / "limits.md").read_text().startswith("| policy |")
 
 
-def test_limits_rejects_bad_speeds():
-    r = run("limits", "--scenario", "highway", "--kmh", "0")
-    assert r.returncode != 0 and "--kmh" in r.stderr and "Traceback" not in r.stderr
+@pytest.mark.parametrize("args, needle", [
+    (["--kmh", "0"], "--kmh"),
+    (["--max-steps", "0"], "--max-steps"),
+    (["--policies", "idm", "teleport"], "unknown policy"),
+])
+def test_limits_rejects_bad_input(args, needle):
+    r = run("limits", "--scenario", "highway", *args)
+    assert r.returncode != 0 and needle in r.stderr and "Traceback" not in r.stderr
 
 
 class _ScriptedEnv:

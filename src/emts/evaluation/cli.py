@@ -93,9 +93,15 @@ def cmd_limits(args) -> int:
 
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if args.max_steps < 10:
+        raise UserError("--max-steps must be at least 10 (it stands for 'no time limit'; the default is 3000)")
     if not args.kmh or min(args.kmh) <= 0:
         raise UserError("--kmh takes one or more positive speeds, e.g. --kmh 15 20 25")
     cfg = replace(load_env_config(args, args.scenario), time_limit=args.max_steps)
+    from emts.evaluation.agents import make_agent
+
+    for policy in args.policies:  # a bad spec fails here, before hours of driving the others
+        make_agent(policy)
     results = {}
     for policy in args.policies:
         _, results[policy] = evaluate(EvalRequest(cfg, policy, args.episodes, args.seed, args.workers))

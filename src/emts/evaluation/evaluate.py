@@ -31,8 +31,10 @@ class EpisodeResult(NamedTuple):
 STOPPED_KMH = 2.0  # below this the car counts as standing
 
 
-def run_episode(env, agent, seed: int) -> EpisodeResult:
-    """One episode; the agent returns an action [2] or a skill [T, 2] each decision."""
+def run_episode(env, agent, seed: int, on_decision=None) -> EpisodeResult:
+    """One episode; the agent returns an action [2] or a skill [T, 2] each decision.
+
+    ``on_decision(env, action)``, if given, is called before each action is executed (emts trace)."""
     obs, info = env.reset(seed=seed)
     route_length_m = float(info.get("route_length_m", 0.0))
     agent.reset(env, seed)
@@ -45,6 +47,8 @@ def run_episode(env, agent, seed: int) -> EpisodeResult:
         a = np.asarray(agent.act(obs, env))
         decisions += 1
         stopped += int(decisions > 1 and speed_kmh < STOPPED_KMH)
+        if on_decision is not None:
+            on_decision(env, a)
         if a.ndim == 2:
             s = execute_skill(env, a)
             obs, r, term, trunc, info, n = s.obs, s.reward, s.terminated, s.truncated, s.info, s.steps

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
-from emts.evaluation.evaluate import STOPPED_KMH
+from emts.evaluation.evaluate import STOPPED_KMH, run_episode
 
 FREE_ROAD_M = 20.0
 
@@ -60,31 +60,24 @@ def is_stall(d: Decision) -> bool:
 
 
 def trace_episode(env, agent, seed: int) -> dict[str, Any]:
-    from emts.envs.skill import execute_skill
-
-    obs, _ = env.reset(seed=seed)
-    agent.reset(env, seed)
     decisions: list[Decision] = []
-    while True:
-        a = np.asarray(agent.act(obs, env)).reshape(-1, 2)
+
+    def record(env, action) -> None:
+        a = np.asarray(action).reshape(-1, 2)
         gap, front_kmh = front_car(env)
         decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()), float(a[:, 1].mean())))
-        step = execute_skill(env, a)
-        obs = step.obs
-        if step.terminated or step.truncated:
-            break
-    info = step.info
-    end = ("success" if info["success"] else "crash" if info["crash"] else "out_of_road" if info["out_of_road"]
-           else "timeout")
-    return {"seed": seed, "end": end, "route_completion": float(info["route_completion"]),
+
+    r = run_episode(env, agent, seed, on_decision=record)
+    end = "success" if r.success else "crash" if r.crash else "out_of_road" if r.out_of_road else "timeout"
+    return {"seed": seed, "end": end, "route_completion": float(r.route_completion),
             "decisions": [d._asdict() for d in decisions],
             "stall_share": sum(map(is_stall, decisions)) / len(decisions),
-            "crash_neighbours": neighbours(env) if info["crash"] else []}
+            "crash_neighbours": neighbours(env) if r.crash else []}
 
 
 def summarize_traces(episodes: list[dict]) -> dict[str, Any]:
     n = sum(len(e["decisions"]) for e in episodes)
-    stalls = sum(e["stall_share"] * len(e["decisions"]) for e in episodes)
+    stalls = sum(is_stall(Decision(**d)) for e in episodes for d in e["decisions"])
     ends = [e["end"] for e in episodes]
     return {"episodes": len(episodes), "decisions": n, "stall_share": stalls / max(n, 1),
             "mean_speed_kmh": float(np.mean([d["speed_kmh"] for e in episodes for d in e["decisions"]])) if n else 0.0,
