@@ -90,12 +90,18 @@ def test_intersection_tasks_follow_the_seed():
 
 def test_skill_execution_sums_rewards_and_stops_early():
     with make_env("highway", time_limit=15) as env:
-        env.reset(seed=100002)
+        _, reset_info = env.reset(seed=100002)
+        assert reset_info["time_left"] == 1.0 and env.progress_info()["time_left"] == 1.0
         step = execute_skill(env, np.tile([0.5, 0.0], (10, 1)))
         assert step.steps == 10 and not step.terminated
+        # the clock a time-aware value reads: a third of the 15-step limit is left
+        assert step.info["time_left"] == pytest.approx(5 / 15) and env.progress_info() == pytest.approx(
+            {"time_left": 5 / 15, "route_completion": step.info["route_completion"]})
+        assert step.info["route_completion"] > reset_info["route_completion"]
         assert step.reward == pytest.approx(sum(step.info["skill_rewards"]))
         step = execute_skill(env, np.tile([0.5, 0.0], (10, 1)))
         assert step.steps == 5 and step.truncated and step.info["timeout"]  # limit hit at 15
+        assert step.info["time_left"] == 0.0
         skill_env = SkillEnv(env, horizon=10)
         skill_env.reset(seed=100002)
         _, r, _, _, info = skill_env.step(np.tile([0.5, 0.0], (10, 1)))

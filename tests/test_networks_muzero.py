@@ -152,6 +152,23 @@ def test_speed_input_reaches_the_state_and_is_required():
         assert torch.equal(plain.initial_inference(obs).state, plain.initial_inference(obs, torch.ones(3)).state)
 
 
+def test_progress_input_reaches_the_state_and_is_required():
+    net = _randomise_heads(_net(progress_input=True))
+    obs = _obs(net.config, b=3)
+    early = torch.tensor([[1.0, 1.0], [0.5, 0.5], [0.2, 0.1]])
+    late = early.clone()
+    late[0, 0] = 0.05  # only root 0's clock moves
+    with torch.inference_mode():
+        a, b = net.initial_inference(obs, None, early), net.initial_inference(obs, None, late)
+    assert not torch.allclose(a.state[0], b.state[0]) and not torch.isclose(a.value[0], b.value[0])
+    assert torch.equal(a.state[1:], b.state[1:])
+    with pytest.raises(ValueError, match="progress"):
+        net.initial_inference(obs)
+    plain = _net()  # without progress_input the progress is ignored
+    with torch.inference_mode():
+        assert torch.equal(plain.initial_inference(obs).state, plain.initial_inference(obs, None, late).state)
+
+
 def test_policy_parameters_are_bounded():
     net = _net()
     cfg = net.config

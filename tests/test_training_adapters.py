@@ -322,3 +322,16 @@ def test_policy_loss_and_unroll_loss_hand_checks():
     assert math.isfinite(float(policy_loss(log_q, torch.tensor([[0.5, 0.0, 0.5]]), torch.ones(1))))
     logits = torch.zeros(2, 41)
     assert float(scalar_loss(logits, torch.zeros(2), torch.tensor([1.0, 0.0]))) == pytest.approx(math.log(41) / 2)
+
+
+@pytest.mark.parametrize("info, expected", [
+    ({"time_left": 0.25, "route_completion": 0.6}, [0.25, 0.4]),
+    ({}, [1.0, 1.0]),  # an env that reports neither: a full clock, the whole route left
+    ({"time_left": -0.1, "route_completion": 1.3}, [0.0, 0.0]),  # clipped to [0, 1]
+])
+def test_progress_features_from_env_info(info, expected):
+    from emts.training.actor import progress_of
+
+    out = progress_of(info)
+    assert out.dtype == np.float32 and out.shape == (2,)
+    np.testing.assert_allclose(out, expected, atol=1e-7)

@@ -90,6 +90,33 @@ def test_speed_input_action_embedding_and_random_children_end_to_end(tmp_path, f
     assert agent.actor.net.config.speed_input and agent.act(np.zeros((1, 8, 8), np.uint8), None).shape == (10, 2)
 
 
+def test_progress_input_end_to_end(tmp_path):
+    """A toy run with a time-aware network: every stored decision carries the clock the env
+    reported before it (1 at the start, falling by steps / time limit per skill) and the route
+    left (1 at the start); the reloaded agent reads both from a live env."""
+    from emts.training.agent import current_progress, load_trained_agent
+    from emts.training.replay import load_trajectories
+    from emts.training.toy import ToyLaneEnv
+    from emts.training.trainer import train
+
+    cfg = toy_config(env_steps=1000, eval={"episodes": 2}, network={"progress_input": True})
+    train(cfg, tmp_path / "run")
+    data = [t.data for f in sorted((tmp_path / "run" / "replay").glob("chunk_*.npz")) for _, t in load_trajectories(f)[1]]
+    assert len(data) >= 3
+    limit = cfg.toy.time_limit
+    for d in data:
+        clock, route_left = d["progress"][:, 0], d["progress"][:, 1]
+        assert clock[0] == 1.0 and route_left[0] == 1.0
+        np.testing.assert_allclose(clock[1:], 1.0 - np.cumsum(d["steps"][:-1]) / limit, atol=1e-6)
+        assert ((route_left >= 0.0) & (route_left <= 1.0)).all()
+    agent = load_trained_agent(tmp_path / "run")
+    env = ToyLaneEnv(cfg.toy)
+    obs, _ = env.reset(seed=3)
+    env.step(np.array([1.0, 0.0]))
+    np.testing.assert_allclose(current_progress(env), [1.0 - 1 / limit, 1.0 - env.state[3] / cfg.toy.goal_m], atol=1e-6)
+    assert agent.actor.net.config.progress_input and agent.act(env._obs(), env).shape == (10, 2)
+
+
 def test_network_bootstrap_refreshes_the_replay_values_during_training(tmp_path):
     import torch
 

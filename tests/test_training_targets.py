@@ -89,7 +89,7 @@ def test_network_bootstrap_reads_the_refreshed_values():
     np.testing.assert_array_equal(buf.data["value_estimate"][:4], [10, 20, 30, 40])  # the search values on add
     seen = []
 
-    def value_fn(obs, speed):
+    def value_fn(obs, speed, progress):
         seen.append(len(obs))
         return 100.0 + obs[:, 0, 0, 0].astype(np.float32)  # obs of decision i holds i: value 100 + i
 

@@ -172,7 +172,8 @@ class DrivingEnv(gym.Env):
         self.max_steps = self.cfg.max_steps(self.route_length)
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
                               "route_length_m": self.route_length, "time_limit": self.max_steps,
-                              "speed_mps": float(self.vehicle.speed)}
+                              "speed_mps": float(self.vehicle.speed), "time_left": 1.0,
+                              "route_completion": float(np.clip(self.vehicle.navigation.route_completion, 0.0, 1.0))}
 
     def step(self, action):
         if self._md is None:
@@ -200,9 +201,17 @@ class DrivingEnv(gym.Env):
             "success": outcome.success, "crash": outcome.crash, "out_of_road": outcome.out_of_road,
             "timeout": timeout, "route_completion": float(np.clip(nav.route_completion, 0.0, 1.0)),
             "speed_kmh": float(self.vehicle.speed_km_h), "speed_mps": float(self.vehicle.speed), "reward_terms": terms._asdict(),
-            "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
+            "steps": self._steps, "time_left": max(0.0, 1.0 - self._steps / self.max_steps), "return": self._return,
+            "seed": self.seed_used, "task": self.task,
         }
         return self._obs(o), float(r), terminated, timeout, info
+
+    def progress_info(self) -> dict[str, float]:
+        """``time_left`` (fraction of the time limit) and ``route_completion`` now, as in ``info``."""
+        if self._md is None:
+            return {"time_left": 1.0, "route_completion": 0.0}
+        return {"time_left": max(0.0, 1.0 - self._steps / self.max_steps),
+                "route_completion": float(np.clip(self.vehicle.navigation.route_completion, 0.0, 1.0))}
 
     def render(self):
         if self.render_mode != "rgb_array" or self._md is None:

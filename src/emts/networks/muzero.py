@@ -67,6 +67,9 @@ class NetworkConfig:
     num_dynamics_blocks: int = param(1, "residual MLP blocks in the dynamics (the first takes the action)", low=1, high=8)
     speed_input: bool = param(False, "give the representation h the ego speed besides the view ([v/10, (v/10)^2], "
                               "v in m/s, next to the conv features), as the skill decoder and the expert encoders get it")
+    progress_input: bool = param(False, "give the representation h the episode's progress besides the view: [time left / time "
+                                 "limit, route left] in [0, 1], so the value can see a timeout coming (time-aware value, "
+                                 "Pardo et al. 2018)")
     action_embedding: int = param(0, "continuous actions: 0 feeds the raw D-dim action next to the state into the dynamics; "
                                   "E > 0 feeds E features 2*tanh(W a + b) instead (random-feature init, learned), so the "
                                   "action carries a real share of the dynamics' input", low=0, high=4096)
@@ -123,6 +126,7 @@ class NetOutput(NamedTuple):
 
 
 SPEED_FEATURES = 2  # [v/10, (v/10)^2] with speed_input
+PROGRESS_FEATURES = 2  # [time left / time limit, route left] with progress_input
 
 
 def scale_gradient(x: Tensor, scale: float) -> Tensor:
@@ -168,7 +172,8 @@ class MuZeroNet(nn.Module):
         # batch 64 (measured; the outputs agree to float rounding). Checkpoints store contiguous copies.
         self.repr_conv.to(memory_format=torch.channels_last)
         lh, lw = cfg.latent_hw
-        self.repr_fc = nn.Linear(c * lh * lw + (SPEED_FEATURES if cfg.speed_input else 0), s)
+        self.repr_fc = nn.Linear(c * lh * lw + (SPEED_FEATURES if cfg.speed_input else 0)
+                                 + (PROGRESS_FEATURES if cfg.progress_input else 0), s)
 
         # dynamics: block 0 takes the action
         if self._discrete:
@@ -255,9 +260,10 @@ class MuZeroNet(nn.Module):
             return (s - lo) / (hi - lo).clamp_(min=1e-5)
         return F.layer_norm(s, (s.shape[1],))
 
-    def represent(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:
+    def represent(self, obs: Tensor, speed: Tensor | None = None, progress: Tensor | None = None) -> Tensor:
         """h: observation [B, C*stack, H, W] (uint8 in [0, 255], or float in [0, 1]) and, with
-        ``speed_input``, the ego speed [B] in m/s -> state [B, S] (``speed`` is ignored otherwise)."""
+        ``speed_input``, the ego speed [B] in m/s, with ``progress_input``, progress [B, 2]
+        ([time left fraction, route left fraction]) -> state [B, S] (unused inputs are ignored)."""
         cfg = self.config
         if obs.dim() != 4 or tuple(obs.shape[1:]) != (cfg.in_channels, cfg.obs_height, cfg.obs_width):
             raise ValueError(f"observation must be [B, {cfg.in_channels}, {cfg.obs_height}, {cfg.obs_width}] "
@@ -270,6 +276,11 @@ class MuZeroNet(nn.Module):
                 raise ValueError("this network takes the ego speed (speed_input): pass speed [B] in m/s")
             v = torch.as_tensor(speed, dtype=dtype).reshape(-1, 1) * (1.0 / 10.0)
             x = torch.cat((x, v, v * v), 1)
+        if cfg.progress_input:
+            if progress is None:
+                raise ValueError("this network takes the episode progress (progress_input): pass progress [B, 2] "
+                                 "= [time left fraction, route left fraction]")
+            x = torch.cat((x, torch.as_tensor(progress, dtype=dtype).reshape(-1, PROGRESS_FEATURES)), 1)
         return self._normalise(F.linear(x, self.repr_fc.weight, self.repr_fc.bias))
 
     def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
@@ -310,10 +321,10 @@ class MuZeroNet(nn.Module):
         return d * (d.abs() + self._c_two)
 
     # -- public inference ------------------------------------------------------------------------
-    def initial_inference(self, obs: Tensor, speed: Tensor | None = None) -> NetOutput:
-        """Root: obs uint8 [B, C*stack, H, W] (+ speed [B] m/s with ``speed_input``) -> NetOutput
-        with reward 0 and reward_logits None."""
-        state = self.represent(obs, speed)
+    def initial_inference(self, obs: Tensor, speed: Tensor | None = None, progress: Tensor | None = None) -> NetOutput:
+        """Root: obs uint8 [B, C*stack, H, W] (+ speed [B] m/s with ``speed_input``, + progress [B, 2]
+        with ``progress_input``) -> NetOutput with reward 0 and reward_logits None."""
+        state = self.represent(obs, speed, progress)
         vr, pol, bc = self._split(self._heads(state))
         v_logits = vr[:, :self._nv]
         value = self._decode(v_logits)
@@ -342,8 +353,8 @@ class MuZeroNet(nn.Module):
         """Reward logits of (s, a): [B, L] support logits, or [B, 1] discriminator logit D(s, a)."""
         return self._heads(self.dynamics(state, action))[:, self._nv:self._nv + self._nr]
 
-    def forward(self, obs: Tensor, speed: Tensor | None = None) -> NetOutput:
-        return self.initial_inference(obs, speed)
+    def forward(self, obs: Tensor, speed: Tensor | None = None, progress: Tensor | None = None) -> NetOutput:
+        return self.initial_inference(obs, speed, progress)
 
     # -- policies ----------------------------------------------------------------------------------
     def sample_children(self, policy: Tensor, k: int, generator: torch.Generator | None = None, *,

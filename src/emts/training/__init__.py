@@ -8,7 +8,7 @@ Public API (import from the submodules; this package imports nothing heavy):
 * ``emts.training.adapters``: ``ActionAdapter`` (``LatentSkillAdapter`` = EMTS,
   ``ContinuousActionAdapter``, ``SampledDiscreteAdapter``, ``FullExpansionAdapter``),
   ``make_adapter``, ``root_prior``, ``RootParams``;
-* ``emts.training.actor``: ``Actor.plan(obs, speeds, ActParams) -> Plan``;
+* ``emts.training.actor``: ``Actor.plan(obs, speeds, ActParams, progress) -> Plan``;
 * ``emts.training.replay``: ``ReplayBuffer``, ``ReplaySpec``, ``Trajectory``, ``ReplayStore``;
 * ``emts.training.targets``: ``nstep_value_targets``, ``policy_targets``, ``make_unroll_batch``;
 * ``emts.training.losses`` / ``learner``: ``unroll_loss``, ``LossTerm``, ``Learner``, ``TrainingDiverged``;

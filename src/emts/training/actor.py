@@ -1,6 +1,6 @@
 """Batched acting: one search over B roots, one decision per env.
 
-``Actor.plan(obs [B, C, H, W] uint8, speeds [B] m/s, params) -> Plan``:
+``Actor.plan(obs [B, C, H, W] uint8, speeds [B] m/s, params, progress [B, 2]) -> Plan``:
 
 1. ``initial_inference`` on the B observations (one network call);
 2. root children and prior from the action adapter (EMTS: K samples from
@@ -16,7 +16,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -24,6 +24,16 @@ import torch
 from emts.networks.muzero import MuZeroNet
 from emts.search import RecurrentOutput, RootOutput, SearchSettings, search, select_action
 from emts.training.adapters import ActionAdapter, RootParams
+
+
+def progress_of(info: Mapping) -> np.ndarray:
+    """``[time left / time limit, route left]`` (float32 [2], both in [0, 1]) from an env info
+    dict: the ``progress_input`` of a network. Why: the time limit ends an episode as a failure,
+    and a value that cannot see the clock cannot tell standing still early from standing still
+    with the limit a few seconds away (Pardo et al. 2018, "Time limits in RL")."""
+    time_left = float(np.clip(info.get("time_left", 1.0), 0.0, 1.0))
+    route_left = 1.0 - float(np.clip(info.get("route_completion", 0.0), 0.0, 1.0))
+    return np.array([time_left, route_left], np.float32)
 
 
 class ActParams(NamedTuple):
@@ -73,7 +83,9 @@ class Actor:
         # the model predicts no episode end (MuZero): continuation 1; absorbing states are learned as value 0
         return RecurrentOutput(out.reward.numpy(), ones, logits, out.value.numpy(), actions, valid), out.state.numpy()
 
-    def plan(self, obs: np.ndarray, speeds: np.ndarray, params: ActParams = ActParams()) -> Plan:
+    def plan(self, obs: np.ndarray, speeds: np.ndarray, params: ActParams = ActParams(),
+             progress: np.ndarray | None = None) -> Plan:
+        """B decisions; ``progress [B, 2]`` (:func:`progress_of`) is needed by ``progress_input`` networks."""
         settings = self.settings
         if not params.noise and settings.root_exploration_fraction > 0.0:
             import dataclasses
@@ -84,7 +96,8 @@ class Actor:
         with torch.inference_mode():
             obs_t = torch.from_numpy(np.ascontiguousarray(obs))
             speeds_t = torch.as_tensor(np.asarray(speeds, dtype=np.float32))
-            out = self.net.initial_inference(obs_t, speeds_t)
+            prog_t = None if progress is None else torch.as_tensor(np.asarray(progress, dtype=np.float32))
+            out = self.net.initial_inference(obs_t, speeds_t, prog_t)
             kids = self.adapter.root_children(self.net, out, obs_t, speeds_t, self.k, self.gen, self.rng, params.root)
             root = RootOutput(prior_logits=kids.prior_logits, value=out.value.numpy(), embedding=out.state.numpy(),
                               actions=kids.actions, valid=kids.valid)
@@ -101,11 +114,13 @@ class Actor:
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
                     log_p_me=kids.log_p_me, expert_latents=kids.expert_latents)
 
-    def value_of(self, obs: np.ndarray, speeds: np.ndarray | None = None) -> np.ndarray:
-        """The network's value [B] of observations [B, C, H, W] at speeds [B] m/s (bootstrap of cut episodes)."""
+    def value_of(self, obs: np.ndarray, speeds: np.ndarray | None = None, progress: np.ndarray | None = None) -> np.ndarray:
+        """The network's value [B] of observations [B, C, H, W] at speeds [B] m/s and progress
+        [B, 2] (bootstrap of cut episodes)."""
         with torch.inference_mode():
             sp = None if speeds is None else torch.as_tensor(np.asarray(speeds, dtype=np.float32))
-            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp).value.numpy().copy()
+            pr = None if progress is None else torch.as_tensor(np.asarray(progress, dtype=np.float32))
+            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp, pr).value.numpy().copy()
 
 
 def explore_children(idx: np.ndarray, valid: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:

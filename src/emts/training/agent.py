@@ -44,6 +44,15 @@ def current_speed(env) -> float:
         return 0.0
 
 
+def current_progress(env) -> np.ndarray:
+    """``[time left, route left]`` (:func:`emts.training.actor.progress_of`) of an env with
+    ``progress_info()`` (DrivingEnv, the toy env); ``[1, 1]`` otherwise."""
+    from emts.training.actor import progress_of
+
+    fn = getattr(env, "progress_info", None)
+    return progress_of(fn() if fn is not None else {})
+
+
 class TrainedAgent:
     """A checkpointed network + search acting greedily on one env."""
 
@@ -64,7 +73,8 @@ class TrainedAgent:
         if self.obs_shape and tuple(np.shape(obs)) != self.obs_shape:
             raise UserError(f"agent {self.name} was trained on {self.scenario} with observations {list(self.obs_shape)}; "
                             f"this env gives {list(np.shape(obs))}")
-        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params)
+        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params,
+                               current_progress(env)[None])
         return plan.env_actions[0]
 
 

@@ -40,16 +40,17 @@ def bench_plan(cfg, batch: int, repeats: int = 50, warmup: int = 5, checkpoint: 
     rng = np.random.default_rng(cfg.seed)
     obs = rng.integers(0, 256, size=(batch, *build.obs_shape(cfg)), dtype=np.uint8)
     speeds = rng.uniform(0.0, 10.0, size=batch)
+    progress = rng.uniform(0.0, 1.0, size=(batch, 2)).astype(np.float32)
     params = ActParams(root=build.root_params(cfg, 0), temperature=1.0, noise=cfg.search.exploration_fraction > 0)
     for _ in range(warmup):
-        actor.plan(obs, speeds, params)
+        actor.plan(obs, speeds, params, progress)
     # best of `rounds` medians: robust to other processes on a shared machine (as networks.bench)
     best, times = float("inf"), []
     for _ in range(rounds):
         ts = []
         for _ in range(repeats):
             t = time.perf_counter()
-            actor.plan(obs, speeds, params)
+            actor.plan(obs, speeds, params, progress)
             ts.append(time.perf_counter() - t)
         if np.median(ts) < best:
             best, times = float(np.median(ts)), ts

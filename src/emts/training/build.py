@@ -43,9 +43,10 @@ def build_parts(cfg: TrainConfig) -> Parts:
         if int(experts.latent_dim) != int(decoder.latent_dim):
             raise UserError(f"the experts give {experts.latent_dim}-d latents but the skill decoder takes "
                             f"{decoder.latent_dim}-d ones: train them against the same decoder")
-    if cfg.algo == "efficient-imitate" and cfg.network.speed_input:
-        raise UserError("config key 'network.speed_input': efficient-imitate's demonstration batches carry no speed "
-                        "yet; set it to false for this algorithm")
+    for key in ("speed_input", "progress_input"):
+        if cfg.algo == "efficient-imitate" and getattr(cfg.network, key):
+            raise UserError(f"config key 'network.{key}': efficient-imitate's demonstration batches carry no "
+                            f"{key.split('_')[0]} yet; set it to false for this algorithm")
     adapter = make_adapter(cfg.algo, decoder, experts, cfg.imitation.bc_children)
     return Parts(adapter, decoder, experts, network_config(cfg, adapter))
 
@@ -106,7 +107,9 @@ def train_seed_limit(cfg: TrainConfig) -> int:
 def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
     n_exp = int(parts.experts.num_experts) if parts.experts is not None else 0
     d = int(parts.experts.latent_dim) if parts.experts is not None else 0
-    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, bool(parts.network_config.speed_input))
+    net = parts.network_config
+    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, bool(net.speed_input),
+                      bool(net.progress_input))
 
 
 def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:

@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from emts.training.actor import ActParams, Actor
+from emts.training.actor import ActParams, Actor, progress_of
 
 
 def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams, episodes: list | None = None) -> dict:
@@ -22,13 +22,14 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
         s = [queue.pop() for _ in indices]
         obs, infos = pool.reset(s, indices)
         for j, i in enumerate(indices):
-            active[i] = {"seed": s[j], "obs": obs[j], "speed": float(infos[j].get("speed_mps", 0.0)), "ret": 0.0,
-                         "steps": 0}
+            active[i] = {"seed": s[j], "obs": obs[j], "speed": float(infos[j].get("speed_mps", 0.0)),
+                         "progress": progress_of(infos[j]), "ret": 0.0, "steps": 0}
 
     start(list(range(n_envs)))
     while active:
         idx = sorted(active)
-        plan = actor.plan(np.stack([active[i]["obs"] for i in idx]), np.array([active[i]["speed"] for i in idx]), params)
+        plan = actor.plan(np.stack([active[i]["obs"] for i in idx]), np.array([active[i]["speed"] for i in idx]), params,
+                          np.stack([active[i]["progress"] for i in idx]))
         # no auto-reset: finished envs take the next queued seed below
         pool.send_step(idx, plan.env_actions, [None] * len(idx))
         obs, rew, term, trunc, infos = pool.recv_step(idx)
@@ -37,7 +38,7 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
             ep, info = active[i], infos[j]
             ep["ret"] += float(rew[j])
             ep["steps"] += int(info.get("skill_steps", 1))
-            ep["obs"], ep["speed"] = obs[j], float(info.get("speed_mps", 0.0))
+            ep["obs"], ep["speed"], ep["progress"] = obs[j], float(info.get("speed_mps", 0.0)), progress_of(info)
             if term[j] or trunc[j]:
                 results.append({"seed": ep["seed"], "return": ep["ret"], "steps": ep["steps"],
                                 "failed": "worker_failure" in info,

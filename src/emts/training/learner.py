@@ -27,7 +27,7 @@ def to_torch(batch: UnrollBatch) -> TorchBatch:
 
     return TorchBatch(t(batch.obs), t(batch.actions), t(batch.rewards), t(batch.reward_mask), t(batch.values),
                       t(batch.value_mask), t(batch.children), t(batch.policy), t(batch.policy_mask),
-                      t(batch.expert_latents), t(batch.speed))
+                      t(batch.expert_latents), t(batch.speed), t(batch.progress))
 
 
 def loss_weights(cfg: LearnerConfig, expert_aux: float = 0.0) -> LossWeights:

@@ -35,6 +35,7 @@ class TorchBatch(NamedTuple):
     policy_mask: Tensor  # [B, J+1]
     expert_latents: Tensor | None  # [B, J+1, N, d]
     speed: Tensor | None = None  # [B] m/s at t (networks with speed_input)
+    progress: Tensor | None = None  # [B, 2] at t (networks with progress_input)
 
 
 class LossWeights(NamedTuple):
@@ -84,7 +85,7 @@ def expert_aux_loss(policy: Tensor, latents: Tensor, num_components: int, dim: i
 
 def unroll(net: MuZeroNet, adapter: ActionAdapter, batch: TorchBatch, grad_scale: float) -> StepOutputs:
     """initial_inference at t, then J recurrent steps with the stored actions."""
-    out = net.initial_inference(batch.obs, batch.speed)
+    out = net.initial_inference(batch.obs, batch.speed, batch.progress)
     outs = [out]
     state = out.state
     for j in range(batch.actions.shape[1]):

@@ -40,6 +40,7 @@ class ReplaySpec:
     num_experts: int = 0  # N (0 = no expert fields)
     latent_dim: int = 0  # d
     speed: bool = False  # store the ego speed (m/s) per decision (networks with speed_input)
+    progress: bool = False  # store [time left, route left] per decision (networks with progress_input)
 
     @property
     def fields(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -56,6 +57,8 @@ class ReplaySpec:
         }
         if self.speed:
             f["speed"] = ((), np.dtype(np.float32))
+        if self.progress:
+            f["progress"] = ((2,), np.dtype(np.float32))
         if self.num_experts:
             f["log_p_me"] = ((k,), np.dtype(np.float32))
             f["expert_latents"] = ((self.num_experts, self.latent_dim), np.dtype(np.float32))
@@ -63,12 +66,13 @@ class ReplaySpec:
 
     def to_json(self) -> dict:
         return {"obs_shape": list(self.obs_shape), "action_width": self.action_width, "num_children": self.num_children,
-                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "speed": self.speed}
+                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "speed": self.speed,
+                "progress": self.progress}
 
     @classmethod
     def from_json(cls, d: dict) -> "ReplaySpec":
         return cls(tuple(d["obs_shape"]), int(d["action_width"]), int(d["num_children"]), int(d["num_experts"]),
-                   int(d["latent_dim"]), bool(d.get("speed", False)))
+                   int(d["latent_dim"]), bool(d.get("speed", False)), bool(d.get("progress", False)))
 
 
 class Trajectory(NamedTuple):
@@ -163,13 +167,14 @@ class ReplayBuffer:
         self.added_decisions += n
 
     def refresh_values(self, value_fn, chunk: int = 256) -> int:
-        """Set ``value_estimate`` of every live decision to ``value_fn(obs [n, ...], speed [n] | None) -> [n]``
-        (the current network's value); returns the number of decisions refreshed."""
+        """Set ``value_estimate`` of every live decision to ``value_fn(obs [n, ...], speed [n] | None,
+        progress [n, 2] | None) -> [n]`` (the current network's value); returns the number refreshed."""
         live = np.flatnonzero(self.data["live"])
-        speed = self.data.get("speed")
+        speed, progress = self.data.get("speed"), self.data.get("progress")
         for i in range(0, len(live), chunk):
             idx = live[i:i + chunk]
-            self.data["value_estimate"][idx] = value_fn(self.data["obs"][idx], None if speed is None else speed[idx])
+            self.data["value_estimate"][idx] = value_fn(self.data["obs"][idx], None if speed is None else speed[idx],
+                                                        None if progress is None else progress[idx])
         return len(live)
 
     def _evict_tail(self) -> None:

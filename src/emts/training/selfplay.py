@@ -19,7 +19,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 
 from emts.envs.vector import ProcessVectorEnv
-from emts.training.actor import ActParams, Actor, Plan
+from emts.training.actor import ActParams, Actor, Plan, progress_of
 from emts.training.replay import ReplaySpec, Trajectory
 from emts.training.worker_fns import step_autoreset
 
@@ -112,6 +112,7 @@ class _Slot:
     seed: int = 0
     obs: np.ndarray | None = None
     speed: float = 0.0
+    progress: np.ndarray = field(default_factory=lambda: progress_of({}))  # [2]: time left, route left
     records: list = field(default_factory=list)  # per decision: dict of replay fields
     ret: float = 0.0
     steps: int = 0
@@ -123,8 +124,8 @@ class RoundStats(NamedTuple):
     episodes: list[EpisodeStats]
 
 
-def _record(plan: Plan, i: int, obs: np.ndarray, speed: float, spec: ReplaySpec) -> dict:
-    rec = {"obs": obs, "speed": speed, "action": plan.action[i], "root_value": plan.root_value[i], "children": plan.children[i],
+def _record(plan: Plan, i: int, obs: np.ndarray, speed: float, progress: np.ndarray, spec: ReplaySpec) -> dict:
+    rec = {"obs": obs, "speed": speed, "progress": progress, "action": plan.action[i], "root_value": plan.root_value[i], "children": plan.children[i],
            "visits": plan.visits[i], "valid": plan.valid[i]}
     if spec.num_experts:
         rec["log_p_me"] = plan.log_p_me[i]
@@ -167,13 +168,14 @@ class Collector:
         seeds = [int(self.seed_fn()) for _ in indices]
         obs, infos = self.pool.reset(seeds, indices)
         for j, i in enumerate(indices):
-            self.slots[i] = _Slot(seed=seeds[j], obs=obs[j], speed=float(infos[j].get("speed_mps", 0.0)))
+            self.slots[i] = _Slot(seed=seeds[j], obs=obs[j], speed=float(infos[j].get("speed_mps", 0.0)),
+                                  progress=progress_of(infos[j]))
 
     def _plan_and_send(self, g: int, params: ActParams) -> None:
         idx = self.groups[g]
         obs = np.stack([self.slots[i].obs for i in idx])
         speeds = np.array([self.slots[i].speed for i in idx])
-        plan = self.actor.plan(obs, speeds, params)
+        plan = self.actor.plan(obs, speeds, params, np.stack([self.slots[i].progress for i in idx]))
         self._plans[g] = plan
         seeds = [int(self.seed_fn()) for _ in idx]
         self._next_seeds.update(zip(idx, seeds))
@@ -191,20 +193,22 @@ class Collector:
             env_steps += n
             failed = "worker_failure" in info
             if not failed:
-                rec = _record(plan, j, slot.obs, slot.speed, self.spec)
+                rec = _record(plan, j, slot.obs, slot.speed, slot.progress, self.spec)
                 rec["reward"], rec["steps"] = float(rew[j]), n
                 slot.records.append(rec)
                 slot.ret += float(rew[j])
                 slot.steps += n
                 slot.obs = obs[j]
                 slot.speed = float(info.get("speed_mps", 0.0))
+                slot.progress = progress_of(info)
             if failed or term[j] or trunc[j]:
                 ended.append((i, info, bool(term[j]), bool(trunc[j]), failed, float(plan.root_value[j])))
         # a cut episode (not terminal) bootstraps from the network's value of its last observation
         cuts = [e for e in ended if not e[2] and not e[4] and not (self.timeout_is_terminal and e[1].get("timeout"))]
         if cuts:
             values = self.actor.value_of(np.stack([self.slots[i].obs for i, *_ in cuts]),
-                                         np.array([self.slots[i].speed for i, *_ in cuts]))
+                                         np.array([self.slots[i].speed for i, *_ in cuts]),
+                                         np.stack([self.slots[i].progress for i, *_ in cuts]))
             cut_values = {i: float(v) for (i, *_), v in zip(cuts, values)}
         for i, info, te, tr, failed, searched_value in ended:
             slot = self.slots[i]
@@ -227,7 +231,8 @@ class Collector:
                 failed_slots.append(i)
             else:
                 self.slots[i] = _Slot(seed=self._next_seeds[i], obs=info["reset_obs"],
-                                      speed=float(info["reset_info"].get("speed_mps", 0.0)))
+                                      speed=float(info["reset_info"].get("speed_mps", 0.0)),
+                                      progress=progress_of(info["reset_info"]))
         if failed_slots:  # a restarted worker is reset here (rare)
             self._reset(failed_slots)
         decisions = len(idx) - sum(1 for e in ended if e[4])

@@ -58,6 +58,7 @@ class UnrollBatch(NamedTuple):
     expert_latents: np.ndarray | None  # [B, J+1, N, d] float32 (EMTS)
     positions: np.ndarray  # [B] int64: flat replay index of t (for debugging / priorities)
     speed: np.ndarray | None = None  # [B] float32: ego speed (m/s) at t (networks with speed_input)
+    progress: np.ndarray | None = None  # [B, 2] float32: [time left, route left] at t (networks with progress_input)
 
 
 def _value_targets(buf: ReplayBuffer, pos: np.ndarray, end: np.ndarray, terminal: np.ndarray, boot: np.ndarray,
@@ -144,4 +145,5 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
         expert_latents=d["expert_latents"][clipped] if "expert_latents" in d else None,
         positions=pos,
         speed=d["speed"][pos] if "speed" in d else None,
+        progress=d["progress"][pos] if "progress" in d else None,
     )

@@ -81,6 +81,11 @@ class ToyLaneEnv(gym.Env):
     def speed_mps(self) -> float:
         return float(self.state[2])
 
+    def progress_info(self) -> dict[str, float]:
+        """``time_left`` (fraction of the time limit) and ``route_completion`` now, as in ``info``."""
+        return {"time_left": max(0.0, 1.0 - self.t / self.cfg.time_limit),
+                "route_completion": float(np.clip(self.state[3] / self.cfg.goal_m, 0.0, 1.0))}
+
     def _obs(self) -> np.ndarray:
         y, th, v, x = self.state
         return encode_state(y, th, v, x, self.cfg)
@@ -92,7 +97,8 @@ class ToyLaneEnv(gym.Env):
         hw = self.cfg.half_width_m
         self.state = np.array([rng.uniform(-0.5, 0.5) * hw, rng.uniform(-0.4, 0.4), rng.uniform(0.0, 3.0), 0.0])
         self.t, self.ret = 0, 0.0
-        return self._obs(), {"seed": self.seed_used, "task": "lane", "speed_mps": self.speed_mps}
+        return self._obs(), {"seed": self.seed_used, "task": "lane", "speed_mps": self.speed_mps, "time_left": 1.0,
+                             "route_completion": 0.0}
 
     def step(self, action):
         thr, steer = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
@@ -113,7 +119,8 @@ class ToyLaneEnv(gym.Env):
         self.ret += r
         info = {"success": bool(success), "crash": False, "out_of_road": bool(out_of_road), "timeout": bool(timeout),
                 "route_completion": float(np.clip(x_new / self.cfg.goal_m, 0.0, 1.0)), "speed_mps": v,
-                "speed_kmh": v * 3.6, "task": "lane", "return": self.ret, "steps": self.t, "seed": self.seed_used}
+                "speed_kmh": v * 3.6, "task": "lane", "return": self.ret, "steps": self.t, "seed": self.seed_used,
+                "time_left": max(0.0, 1.0 - self.t / self.cfg.time_limit)}
         return self._obs(), float(r), bool(terminated), bool(timeout), info
 
 
