@@ -278,6 +278,26 @@ def test_primitive_children_fill_the_last_root_slots(expert_children, m):
     np.testing.assert_allclose(p[:, :-m] / p[:, :-m].sum(1, keepdims=True), q[:, :-m] / q[:, :-m].sum(1, keepdims=True))
 
 
+def test_a_stopped_car_gets_no_braking_primitives():
+    """Below ``primitive_stop_speed`` the braking primitives (hard brake, brake) are copies of
+    "hold" and are left out; a moving car keeps all four; the search never visits a left-out child."""
+    from emts.training.actor import ActParams, Actor
+
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
+    params = params._replace(primitive_children=4, primitive_prior_share=0.4, primitive_stop_speed=1.0)
+    obs, speeds = torch.zeros(3, 1, 8, 8, dtype=torch.uint8), torch.tensor([0.3, 0.999, 8.0])
+    with torch.inference_mode():
+        kids = adapter.root_children(net, net.initial_inference(obs), obs, speeds, 8, torch.Generator().manual_seed(0),
+                                     np.random.default_rng(0), params)
+    # slots 4-7: hard brake (-0.8), hold (0), brake (-0.4), accelerate (0.5)
+    np.testing.assert_array_equal(kids.valid[:, 4:], [[False, True, False, True]] * 2 + [[True] * 4])
+    assert kids.valid[:, :4].all()
+    actor = Actor(net, adapter, SearchSettings(num_simulations=40, num_samples=8, root_exploration_fraction=0.0))
+    plan = actor.plan(obs.numpy(), speeds.numpy(), ActParams(params, 1.0, False))
+    assert (plan.visits[~kids.valid] == 0).all() and not plan.valid[:2, [4, 6]].any() and plan.valid[2].all()
+    assert plan.visits.sum(1).tolist() == [40, 40, 40]
+
+
 @pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
 def test_explore_children_swaps_the_stated_share_uniformly_over_valid_children(fraction):
     from emts.training.actor import explore_children

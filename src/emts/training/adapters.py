@@ -59,6 +59,7 @@ class RootParams(NamedTuple):
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
     primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
+    primitive_stop_speed: float = 0.0  # m/s: below it the braking primitives (throttle < 0) are invalid children
 
 
 class RootChildren(NamedTuple):
@@ -179,6 +180,7 @@ class LatentSkillAdapter(_ContinuousAdapter):
             z[:, :n] = np.clip(latents[:, :n].numpy(), -ATANH_CLIP, ATANH_CLIP)
             source = source.copy()
             source[:, :n] = np.arange(n)
+        valid = None
         if params.primitive_children:
             table = self.primitives(params.primitive_throttles)
             m = min(int(params.primitive_children), table.num_primitives, k - (int(latents.shape[1]) if params.expert_children else 0))
@@ -186,6 +188,12 @@ class LatentSkillAdapter(_ContinuousAdapter):
                 z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
                 source = source.copy()
                 source[:, k - m:] = -2
+                if params.primitive_stop_speed > 0.0:
+                    # a stopped car's braking primitives are copies of "hold": keep one copy
+                    braking = np.asarray(params.primitive_throttles[:m], dtype=np.float64) < 0.0  # [m]
+                    stopped = speeds.numpy().astype(np.float64) < params.primitive_stop_speed  # [B]
+                    valid = np.ones(z.shape[:2], dtype=bool)
+                    valid[:, k - m:] = ~(stopped[:, None] & braking[None, :])
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
@@ -199,7 +207,7 @@ class LatentSkillAdapter(_ContinuousAdapter):
             logits = reserve_prior_mass(logits, source == -2, params.primitive_prior_share)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
-        return RootChildren(z, logits, None, log_p_me, latents.numpy().astype(np.float32), source)
+        return RootChildren(z, logits, valid, log_p_me, latents.numpy().astype(np.float32), source)
 
     def primitives(self, throttles: tuple[float, ...] = TARGET_THROTTLES):
         """The primitive-latent table of this decoder for these target throttles; built on first

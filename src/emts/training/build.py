@@ -118,7 +118,7 @@ def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:
                       normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
                       density_space=e.density_space, expert_children=e.expert_children,
                       primitive_children=e.primitive_children, primitive_prior_share=e.primitive_prior_share,
-                      primitive_throttles=tuple(e.primitive_throttles))
+                      primitive_throttles=tuple(e.primitive_throttles), primitive_stop_speed=e.primitive_stop_speed)
 
 
 def new_network(cfg: TrainConfig, parts: Parts, seed: int) -> MuZeroNet:

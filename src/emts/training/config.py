@@ -95,6 +95,11 @@ class ExpertConfig:
     primitive_prior_share: float = param(0.0, "root prior mass the primitive children share equally (the others keep "
                                          "their P_adj, scaled to the rest); 0 = P_adj for them too, which is ~0: f and "
                                          "the experts put no density on braking, so pUCT never visits them", low=0.0, high=0.9)
+    primitive_stop_speed: float = param(0.0, "below this ego speed [m/s] the braking primitive children (target "
+                                        "throttle < 0) are left out: a stopped car cannot brake, so they are copies of "
+                                        "'hold', and a search that keeps the best of several noisy Q estimates favours "
+                                        "the skill with the most copies (docs/training.md, session 7); 0 = keep them",
+                                        low=0.0, high=30.0)
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
     weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
