@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from emts.config import from_dict
+from emts.errors import UserError
 from emts.training.config import TrainConfig
 from emts.training.presets import merge, preset_for
 
@@ -115,6 +116,8 @@ def test_progress_input_end_to_end(tmp_path):
     env.step(np.array([1.0, 0.0]))
     np.testing.assert_allclose(current_progress(env), [1.0 - 1 / limit, 1.0 - env.state[3] / cfg.toy.goal_m], atol=1e-6)
     assert agent.actor.net.config.progress_input and agent.act(env._obs(), env).shape == (10, 2)
+    with pytest.raises(UserError, match="progress_info"):  # an env without a clock: said, not guessed
+        agent.act(env._obs(), None)
 
 
 def test_network_bootstrap_refreshes_the_replay_values_during_training(tmp_path):

@@ -45,12 +45,15 @@ def current_speed(env) -> float:
 
 
 def current_progress(env) -> np.ndarray:
-    """``[time left, route left]`` (:func:`emts.training.actor.progress_of`) of an env with
-    ``progress_info()`` (DrivingEnv, the toy env); ``[1, 1]`` otherwise."""
+    """``[time left, route left]`` (:func:`emts.training.actor.progress_of`) of an env (or a
+    Gymnasium wrapper of one) with ``progress_info()``: DrivingEnv, the toy env."""
     from emts.training.actor import progress_of
 
-    fn = getattr(env, "progress_info", None)
-    return progress_of(fn() if fn is not None else {})
+    fn = getattr(env, "progress_info", None) or getattr(getattr(env, "unwrapped", None), "progress_info", None)
+    if fn is None:
+        raise UserError(f"this agent's network reads the episode's clock (network.progress_input) but "
+                        f"{type(env).__name__} has no progress_info(); drive it in an emts env")
+    return progress_of(fn())
 
 
 class TrainedAgent:
@@ -73,8 +76,8 @@ class TrainedAgent:
         if self.obs_shape and tuple(np.shape(obs)) != self.obs_shape:
             raise UserError(f"agent {self.name} was trained on {self.scenario} with observations {list(self.obs_shape)}; "
                             f"this env gives {list(np.shape(obs))}")
-        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params,
-                               current_progress(env)[None])
+        progress = current_progress(env)[None] if self.actor.net.config.progress_input else None
+        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params, progress)
         return plan.env_actions[0]
 
 
