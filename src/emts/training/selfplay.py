@@ -125,8 +125,8 @@ class RoundStats(NamedTuple):
 
 
 def _record(plan: Plan, i: int, obs: np.ndarray, speed: float, progress: np.ndarray, spec: ReplaySpec) -> dict:
-    rec = {"obs": obs, "speed": speed, "progress": progress, "action": plan.action[i], "root_value": plan.root_value[i], "children": plan.children[i],
-           "visits": plan.visits[i], "valid": plan.valid[i]}
+    rec = {"obs": obs, "speed": speed, "progress": progress, "action": plan.action[i], "root_value": plan.root_value[i],
+           "children": plan.children[i], "visits": plan.visits[i], "valid": plan.valid[i]}
     if spec.num_experts:
         rec["log_p_me"] = plan.log_p_me[i]
         rec["expert_latents"] = plan.expert_latents[i]
