@@ -355,3 +355,15 @@ def test_progress_features_from_env_info(info, expected):
     out = progress_of(info)
     assert out.dtype == np.float32 and out.shape == (2,)
     np.testing.assert_allclose(out, expected, atol=1e-7)
+
+
+def test_shipped_encoder_paths_resolve_outside_the_checkout(tmp_path, monkeypatch):
+    from emts.training.components import resolve_package_path
+
+    rel = "src/emts/assets/experts/dagger/expert-normal.safetensors"
+    monkeypatch.chdir(tmp_path)  # no src/ here: the installed package's copy is used
+    found = resolve_package_path(rel)
+    assert found.is_file() and found.parts[-4:] == ("assets", "experts", "dagger", "expert-normal.safetensors")
+    assert not resolve_package_path("src/emts/assets/experts/none.safetensors").exists()
+    (tmp_path / "mine.safetensors").write_bytes(b"x")
+    assert resolve_package_path("mine.safetensors") == tmp_path.joinpath("mine.safetensors").relative_to(tmp_path)

@@ -206,6 +206,21 @@ def load_decoder(choice: str = "auto") -> SkillDecoder:
         return RampControlDecoder(steer_scale=METADRIVE_STEER_SCALE)
 
 
+def resolve_package_path(path):
+    """``path`` as given if it exists; else a repository path ``src/emts/REST`` as the installed
+    package's ``REST`` (the shipped assets travel with the package), so configs that name the
+    shipped encoders work outside a checkout too."""
+    from pathlib import Path
+
+    p = Path(path)
+    parts = p.parts
+    if not p.exists() and len(parts) > 2 and parts[:2] == ("src", "emts"):
+        packaged = Path(__file__).resolve().parents[1].joinpath(*parts[2:])
+        if packaged.exists():
+            return packaged
+    return p
+
+
 def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | None = None,
                  paths: tuple[str, ...] = ()) -> ExpertEnsembleLike:
     """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``; ``toy``.
@@ -227,13 +242,12 @@ def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | Non
         _warn("experts: emts.experts.encoder is not installed, using the stand-in constant experts")
         return ConstantExperts(decoder)
     if paths:
-        from pathlib import Path
-
-        missing = [p for p in paths if not Path(p).is_file()]
+        paths = [resolve_package_path(p) for p in paths]
+        missing = [str(p) for p in paths if not p.is_file()]
         if missing:
             raise UserError(f"config key 'experts.encoders': no encoder checkpoint at {', '.join(missing)}; "
                             "train one with `emts experts train`")
-        return ExpertEnsemble.load(list(paths))
+        return ExpertEnsemble.load([str(p) for p in paths])
     try:
         return ExpertEnsemble.load_default()
     except (UserError, FileNotFoundError) as exc:
