@@ -172,8 +172,7 @@ class DrivingEnv(gym.Env):
         self.max_steps = self.cfg.max_steps(self.route_length)
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
                               "route_length_m": self.route_length, "time_limit": self.max_steps,
-                              "speed_mps": float(self.vehicle.speed), "time_left": 1.0,
-                              "route_completion": float(np.clip(self.vehicle.navigation.route_completion, 0.0, 1.0))}
+                              "speed_mps": float(self.vehicle.speed), **self.progress_info()}
 
     def step(self, action):
         if self._md is None:
@@ -199,10 +198,9 @@ class DrivingEnv(gym.Env):
         self._return += r
         info = {
             "success": outcome.success, "crash": outcome.crash, "out_of_road": outcome.out_of_road,
-            "timeout": timeout, "route_completion": float(np.clip(nav.route_completion, 0.0, 1.0)),
+            "timeout": timeout, **self.progress_info(),
             "speed_kmh": float(self.vehicle.speed_km_h), "speed_mps": float(self.vehicle.speed), "reward_terms": terms._asdict(),
-            "steps": self._steps, "time_left": max(0.0, 1.0 - self._steps / self.max_steps), "return": self._return,
-            "seed": self.seed_used, "task": self.task,
+            "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
         }
         return self._obs(o), float(r), terminated, timeout, info
 

@@ -97,8 +97,7 @@ class ToyLaneEnv(gym.Env):
         hw = self.cfg.half_width_m
         self.state = np.array([rng.uniform(-0.5, 0.5) * hw, rng.uniform(-0.4, 0.4), rng.uniform(0.0, 3.0), 0.0])
         self.t, self.ret = 0, 0.0
-        return self._obs(), {"seed": self.seed_used, "task": "lane", "speed_mps": self.speed_mps, "time_left": 1.0,
-                             "route_completion": 0.0}
+        return self._obs(), {"seed": self.seed_used, "task": "lane", "speed_mps": self.speed_mps, **self.progress_info()}
 
     def step(self, action):
         thr, steer = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
@@ -118,9 +117,8 @@ class ToyLaneEnv(gym.Env):
         r += 5.0 if success else (-5.0 if (out_of_road or timeout) else 0.0)
         self.ret += r
         info = {"success": bool(success), "crash": False, "out_of_road": bool(out_of_road), "timeout": bool(timeout),
-                "route_completion": float(np.clip(x_new / self.cfg.goal_m, 0.0, 1.0)), "speed_mps": v,
-                "speed_kmh": v * 3.6, "task": "lane", "return": self.ret, "steps": self.t, "seed": self.seed_used,
-                "time_left": max(0.0, 1.0 - self.t / self.cfg.time_limit)}
+                **self.progress_info(), "speed_mps": v,
+                "speed_kmh": v * 3.6, "task": "lane", "return": self.ret, "steps": self.t, "seed": self.seed_used}
         return self._obs(), float(r), bool(terminated), bool(timeout), info
 
 
