@@ -1,6 +1,6 @@
 # `make run` (emts.training.demo.run_demo): a short but real EMTS training on the MetaDrive
 # highway with light traffic (density 0.1; the scenario default is 0.3) at a 20 km/h passing
-# limit, about 10 minutes on a 2-core machine, then a greedy evaluation on held-out seeds.
+# limit, about 7 minutes on a 2-core machine, then a greedy evaluation on held-out seeds.
 # The settings are configs/emts_highway_light.yaml's, whose 60 k-step run took success from 0 to
 # 0.96 (docs/training.md, "Session 7"); in the default dense traffic success stays 0 this early.
 algo: emts

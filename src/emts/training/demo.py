@@ -1,8 +1,8 @@
 """The training demo behind ``make run``: ``run_demo(out_dir)``.
 
 A short but real EMTS training on the highway with light traffic (``configs/demo.yaml``, about
-10 minutes on a 2-core machine): self-play in worker processes, learner, periodic greedy evaluation, then a
-final greedy evaluation of the trained run on held-out seeds (``emts evaluate`` machinery),
+7 minutes on a 2-core machine): self-play in worker processes, learner, periodic greedy
+evaluation, then a final greedy evaluation of the trained run on held-out seeds (``emts evaluate`` machinery),
 the learning-curve PNG and a short Markdown report (``OUT/report.md``).
 """
 
@@ -17,31 +17,28 @@ from emts.config import from_dict
 
 # The embedded default, identical to configs/demo.yaml (a test keeps them equal); used when the
 # repository's configs/ folder is not next to the package (an installed wheel).
-DEMO_CONFIG = {'algo': 'emts',
- 'scenario': 'highway',
- 'env_steps': 24000,
- 'seed': 0,
- 'env': {'traffic_density': 0.1,
-         'min_mean_speed_kmh': 20.0,
-         'reward': {'crash': -5.0, 'out_of_road': -5.0, 'timeout': -5.0}},
- 'network': {'action_embedding': 64, 'speed_input': True, 'progress_input': True, 'log_std_min': -2.0},
- 'experts': {'encoders': ['src/emts/assets/experts/dagger/expert-normal.safetensors',
-                          'src/emts/assets/experts/dagger/expert-aggressive.safetensors',
-                          'src/emts/assets/experts/dagger/expert-cruise.safetensors'],
-             'alpha': {'start': 0.5, 'end': 0.1, 'decay_steps': 300000},
-             'gamma': {'start': 0.5, 'end': 0.0, 'decay_steps': 300000},
-             'normalize_prior_terms': True,
-             'primitive_children': 4,
-             'primitive_stop_speed': 1.5,
-             'primitive_prior_share': 0.2},
- 'search': {'num_simulations': 100, 'num_samples': 20, 'unvisited_value': 'parent'},
- 'targets': {'discount': 0.97, 'td_steps': 5},
- 'temperature': {'kind': 'exponential', 'start': 1.0, 'end': 0.25, 'half_life_steps': 30000},
- 'learner': {'replay_ratio': 64, 'min_replay_decisions': 256},
- 'selfplay': {'workers': 4, 'groups': 2, 'random_child_fraction': 0.25},
- 'eval': {'every_env_steps': 8000, 'episodes': 8, 'workers': 2},
- 'checkpoint': {'every_env_steps': 8000},
- 'log': {'every_decisions': 100}}
+DEMO_CONFIG = {
+    "algo": "emts", "scenario": "highway", "env_steps": 24000, "seed": 0,
+    "env": {"traffic_density": 0.1, "min_mean_speed_kmh": 20.0,
+            "reward": {"crash": -5.0, "out_of_road": -5.0, "timeout": -5.0}},
+    "network": {"action_embedding": 64, "speed_input": True, "progress_input": True, "log_std_min": -2.0},
+    "experts": {
+        "encoders": [f"src/emts/assets/experts/dagger/{name}.safetensors"
+                     for name in ("expert-normal", "expert-aggressive", "expert-cruise")],
+        "alpha": {"start": 0.5, "end": 0.1, "decay_steps": 300000},
+        "gamma": {"start": 0.5, "end": 0.0, "decay_steps": 300000},
+        "normalize_prior_terms": True, "primitive_children": 4, "primitive_stop_speed": 1.5,
+        "primitive_prior_share": 0.2,
+    },
+    "search": {"num_simulations": 100, "num_samples": 20, "unvisited_value": "parent"},
+    "targets": {"discount": 0.97, "td_steps": 5},
+    "temperature": {"kind": "exponential", "start": 1.0, "end": 0.25, "half_life_steps": 30000},
+    "learner": {"replay_ratio": 64, "min_replay_decisions": 256},
+    "selfplay": {"workers": 4, "groups": 2, "random_child_fraction": 0.25},
+    "eval": {"every_env_steps": 8000, "episodes": 8, "workers": 2},
+    "checkpoint": {"every_env_steps": 8000},
+    "log": {"every_decisions": 100},
+}
 FINAL_EPISODES = 10
 
 
