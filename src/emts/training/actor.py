@@ -58,6 +58,7 @@ class Plan(NamedTuple):
     valid: np.ndarray  # [B, K] bool
     log_p_me: np.ndarray | None  # [B, K] float32 (EMTS)
     expert_latents: np.ndarray | None  # [B, N, d] float32 (EMTS)
+    root_q: np.ndarray | None = None  # [B, K] float64: Q of each root child (0 where unvisited; emts.load_agent explain())
 
 
 class Actor:
@@ -112,7 +113,7 @@ class Actor:
         return Plan(env_actions=env_actions, action=chosen.astype(np.float32), child_index=idx,
                     root_value=res.root_value.astype(np.float32), network_value=out.value.numpy().astype(np.float32),
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
-                    log_p_me=kids.log_p_me, expert_latents=kids.expert_latents)
+                    log_p_me=kids.log_p_me, expert_latents=kids.expert_latents, root_q=res.root_q)
 
     def value_of(self, obs: np.ndarray, speeds: np.ndarray | None = None, progress: np.ndarray | None = None) -> np.ndarray:
         """The network's value [B] of observations [B, C, H, W] at speeds [B] m/s and progress
