@@ -1,0 +1,224 @@
+"""``emts experiment run``: train a grid's unfinished cells, one ``emts train`` process per cell.
+
+A process per cell because MetaDrive is one engine per process and a cell must be stoppable
+at any moment: at the time limit the runner sends the trainer SIGTERM, which it treats as
+Ctrl-C (write a checkpoint, close its workers, exit); a trainer still alive after
+``grace_s`` is killed and resumes from its previous checkpoint next time. The trainer gets
+SIGTERM too if the runner itself dies (Linux PR_SET_PDEATHSIG), so no orphan keeps training.
+
+While a cell trains the runner watches its checkpoints: each checkpoint written right after an
+evaluation that beats the best so far is copied (network + the state the agent loader reads) to
+``RUN/best/``, the network ``emts experiment ship`` puts in the package.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from emts.errors import UserError
+from emts.experiments.export import best_eval, export_cell
+from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, train_config
+from emts.experiments.state import Layout, cell_state
+from emts.utils.io import atomic_write_json, atomic_write_text
+
+BEST_DIR = "best"
+POLL_S = 2.0
+
+
+@dataclass(frozen=True)
+class CellOutcome:
+    cell: Cell
+    outcome: str  # done | stopped | failed | blocked | skipped
+    env_steps: int
+    note: str = ""
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _eval_key(row: dict) -> tuple:
+    return float(row.get("success_rate", 0)), float(row.get("completion_rate", 0)), float(row["env_steps"])
+
+
+def update_best(run_dir: Path) -> dict | None:
+    """Copy the latest checkpoint to RUN/best/ if it was taken right after an evaluation that
+    beats RUN/best/'s; returns the best evaluation so far."""
+    from emts.training.checkpoint import latest_checkpoint
+
+    best_dir = run_dir / BEST_DIR
+    best = None
+    if (best_dir / "state.json").is_file():
+        try:
+            best = json.loads((best_dir / "state.json").read_text())["evals"][-1]
+        except (ValueError, KeyError, IndexError):
+            best = None
+    try:
+        ckpt = latest_checkpoint(run_dir)
+        st = json.loads((ckpt / "state.json").read_text()) if ckpt is not None else None
+    except (UserError, OSError, ValueError):
+        return best
+    if not st or not st.get("evals"):
+        return best
+    last = st["evals"][-1]
+    if last["env_steps"] != st["counters"]["env_steps"] or (best is not None and _eval_key(last) <= _eval_key(best)):
+        return best
+    tmp = run_dir / f".{BEST_DIR}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        shutil.copy2(ckpt / "model.safetensors", tmp / "model.safetensors")
+    except OSError:  # the trainer pruned this checkpoint meanwhile; the next poll sees a newer one
+        shutil.rmtree(tmp, ignore_errors=True)
+        return best
+    atomic_write_json(tmp / "state.json", {"config": st["config"], "counters": st["counters"], "evals": [last],
+                                           "checkpoint": ckpt.name})
+    old = run_dir / f".{BEST_DIR}.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if best_dir.exists():
+        best_dir.rename(old)
+    tmp.rename(best_dir)
+    shutil.rmtree(old, ignore_errors=True)
+    return last
+
+
+def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
+    base = [sys.executable, "-m", "emts.cli", "train"]
+    if resume:
+        return base + ["--resume", str(run_dir), "--env-steps", str(cell.env_steps)]
+    return base + ["--config", str(run_dir / "cell.yaml"), "--out", str(run_dir)]
+
+
+class Runner:
+    def __init__(self, grid: Grid, layout: Layout, deadline: float | None, grace_s: float = 600.0, log=None):
+        self.grid = grid
+        self.layout = layout
+        self.deadline = deadline
+        self.grace_s = grace_s
+        self.log = log or (lambda msg: sys.stderr.write(msg + "\n"))
+        self._terminated = False
+
+    def time_left(self) -> float:
+        return float("inf") if self.deadline is None else self.deadline - time.time()
+
+    def run(self, cells: list[Cell]) -> list[CellOutcome]:
+        old = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum, frame):
+            self._terminated = True
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
+        try:
+            return self._run(cells)
+        finally:
+            signal.signal(signal.SIGTERM, old)
+
+    def _run(self, cells: list[Cell]) -> list[CellOutcome]:
+        states = {c.id: cell_state(c, self.layout, config_json(train_config(c))) for c in cells}
+        # finish what was started first, then the missing cells in grid order (seed-major)
+        todo = [c for c in cells if states[c.id].state == "partial"] + [c for c in cells if states[c.id].state == "missing"]
+        outcomes = [CellOutcome(c, "done", states[c.id].env_steps, "already done") for c in cells
+                    if states[c.id].state == "done"]
+        n_done = len(outcomes)
+        self.log(f"grid {self.grid.name}: {len(cells)} cells selected, {n_done} done, {len(todo)} to train"
+                 + (f", time limit in {self.time_left() / 3600:.2f} h" if self.deadline is not None else ""))
+        for i, cell in enumerate(todo):
+            if self.time_left() <= 0:
+                left = len(todo) - i
+                self.log(f"time limit reached; {left} cell{'s' if left != 1 else ''} left: run the same command again")
+                outcomes += [CellOutcome(c, "skipped", states[c.id].env_steps, "time limit") for c in todo[i:]]
+                break
+            st = states[cell.id]
+            if st.config_changed:
+                note = (f"the grid now sets {', '.join(st.config_changed[:3])}{' ...' if len(st.config_changed) > 3 else ''}"
+                        f" differently from the run that started this cell; move {self.layout.results_dir(cell)} "
+                        f"and {self.layout.run_dir(cell)} away to restart it")
+                self.log(f"[{i + 1}/{len(todo)}] {cell.id}: skipped: {note}")
+                outcomes.append(CellOutcome(cell, "blocked", st.env_steps, note))
+                continue
+            outcomes.append(self._train_cell(cell, st, f"[{i + 1}/{len(todo)}]"))
+        return outcomes
+
+    def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
+        from emts.utils.run_info import git_commit
+
+        run_dir = self.layout.run_dir(cell)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_dir / "cell.yaml", cell_yaml(cell))
+        resume = st.checkpoint_env_steps >= 0 or (run_dir / "config.json").is_file()
+        start_steps = max(st.checkpoint_env_steps, 0)
+        if st.checkpoint_env_steps >= cell.env_steps:  # trained, not exported yet
+            update_best(run_dir)
+            export_cell(cell, self.layout)
+            self.log(f"{tag} {cell.id}: trained before; exported its results")
+            return CellOutcome(cell, "done", st.checkpoint_env_steps, "exported")
+        if resume:
+            self.log(f"{tag} {cell.id}: resuming at {start_steps} of {cell.env_steps} env steps")
+        elif st.committed_env_steps >= 0:
+            self.log(f"{tag} {cell.id}: its checkpoints are gone (runs/ was replaced); training it again from 0 "
+                     f"(the committed curve reached {st.committed_env_steps})")
+        else:
+            self.log(f"{tag} {cell.id}: training 0 -> {cell.env_steps} env steps")
+        started = time.time()
+        cmd = train_command(cell, run_dir, resume)
+        rc, why = self._supervise(cmd, run_dir)
+        update_best(run_dir)
+        after = cell_state(cell, self.layout)
+        session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)), "wall_s": round(time.time() - started, 1),
+                   "from_env_steps": start_steps, "to_env_steps": after.checkpoint_env_steps, "exit_code": rc,
+                   "stopped_by": why, "git_commit": git_commit()}
+        export_cell(cell, self.layout, session)
+        steps = max(after.checkpoint_env_steps, 0)
+        if rc == 0 and steps >= cell.env_steps:
+            self.log(f"{tag} {cell.id}: done at {steps} env steps")
+            return CellOutcome(cell, "done", steps)
+        if why in ("time limit", "interrupted"):
+            self.log(f"{tag} {cell.id}: stopped ({why}) at {steps} env steps; it resumes from there")
+            if why == "interrupted":
+                raise KeyboardInterrupt
+            return CellOutcome(cell, "stopped", steps, why)
+        self.log(f"{tag} {cell.id}: training failed (exit code {rc}); see the error above; its run is in {run_dir}")
+        return CellOutcome(cell, "failed", steps, f"exit code {rc}")
+
+    def _supervise(self, cmd: list[str], run_dir: Path) -> tuple[int, str]:
+        """Run one trainer; SIGTERM it at the deadline (it checkpoints), SIGKILL after the grace period."""
+        kw = {"preexec_fn": _die_with_parent} if sys.platform.startswith("linux") else {}
+        proc = subprocess.Popen(cmd, **kw)
+        why, term_at = "", None
+        try:
+            while True:
+                try:
+                    rc = proc.wait(timeout=POLL_S)
+                    return rc, why or ("finished" if rc == 0 else "failed")
+                except subprocess.TimeoutExpired:
+                    pass
+                update_best(run_dir)
+                if term_at is None and self.time_left() <= 0:
+                    why, term_at = "time limit", time.time()
+                    self.log("emts experiment: time limit reached; asking the trainer to checkpoint and stop")
+                    proc.send_signal(signal.SIGTERM)
+                elif term_at is not None and time.time() - term_at > self.grace_s:
+                    proc.kill()
+        except KeyboardInterrupt:
+            # Ctrl-C reached the trainer too (same process group); a SIGTERM to the runner is passed on
+            if self._terminated:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                rc = proc.wait(timeout=self.grace_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                rc = proc.wait()
+            return rc, "interrupted"

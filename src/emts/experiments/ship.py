@@ -1,0 +1,85 @@
+"""``emts experiment ship``: the best network of a scenario's cells into the package's assets.
+
+Layout (read by ``emts.load_agent("pretrained:<scenario>")``)::
+
+    src/emts/assets/agents/<scenario>.safetensors   the network: MuZeroNet.save's file (weights and the
+                                                    network config in its metadata; no optimiser, no replay)
+    src/emts/assets/agents/<scenario>.json          {"format": 1, "kind": "emts_pretrained_agent",
+                                                     "config": the run's TrainConfig dict,
+                                                     "counters": {"env_steps": N},  (the schedules' step)
+                                                     "evaluation": that network's evaluation row,
+                                                     "source": {grid, cell, checkpoint, git_commit}}
+
+``config`` and ``counters`` carry the same keys as a checkpoint's ``state.json``, so the loader
+builds the agent the way ``emts.training.agent.load_trained_agent`` does.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from emts.errors import UserError
+from emts.experiments.grid import Grid
+from emts.experiments.runner import BEST_DIR, _eval_key
+from emts.experiments.state import Layout
+from emts.utils.io import atomic_path, atomic_write_json
+
+AGENT_FORMAT = 1
+AGENT_KIND = "emts_pretrained_agent"
+DEFAULT_AGENTS_DIR = Path(__file__).resolve().parents[1] / "assets" / "agents"
+
+
+def _candidates(grid: Grid, layout: Layout, scenario: str, algo: str) -> list[tuple[dict, Path, str, dict]]:
+    """(evaluation, checkpoint-like dir, cell id, state) of every cell's best network (or latest checkpoint)."""
+    from emts.training.checkpoint import latest_checkpoint
+
+    out = []
+    for cell in grid.cells():
+        if cell.scenario != scenario or cell.algo != algo:
+            continue
+        run = layout.run_dir(cell)
+        for d in (run / BEST_DIR, None):
+            if d is None:
+                try:
+                    d = latest_checkpoint(run) if run.is_dir() else None
+                except UserError:
+                    d = None
+                if d is None:
+                    continue
+            try:
+                st = json.loads((d / "state.json").read_text())
+            except (OSError, ValueError):
+                continue
+            evals = [e for e in st.get("evals", []) if e.get("env_steps") == st["counters"]["env_steps"]]
+            if evals and (d / "model.safetensors").is_file():
+                out.append((evals[-1], d, cell.id, st))
+                break
+    return out
+
+
+def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", out_dir: Path | None = None) -> dict:
+    from emts.networks.muzero import MuZeroNet
+    from emts.utils.run_info import git_commit
+
+    if scenario not in grid.scenarios:
+        raise UserError(f"grid {grid.name} has no scenario {scenario!r} (it has: {', '.join(grid.scenarios)})")
+    cands = _candidates(grid, layout, scenario, algo)
+    if not cands:
+        raise UserError(f"no trained {algo} network for {scenario} under {layout.runs}: train its cells first "
+                        f"(`emts experiment run {grid.source} --cells '{scenario}/{algo}/*'`)")
+    ev, src, cell_id, st = max(cands, key=lambda c: _eval_key(c[0]))
+    MuZeroNet.load(src / "model.safetensors")  # a readable network, or a one-line error before anything is written
+    out_dir = Path(out_dir) if out_dir is not None else DEFAULT_AGENTS_DIR
+    weights, meta = out_dir / f"{scenario}.safetensors", out_dir / f"{scenario}.json"
+    with atomic_path(weights) as tmp:
+        shutil.copyfile(src / "model.safetensors", tmp)
+    info = {"format": AGENT_FORMAT, "kind": AGENT_KIND, "config": st["config"],
+            "counters": {"env_steps": int(st["counters"]["env_steps"])}, "evaluation": ev,
+            "source": {"grid": grid.name, "cell": cell_id, "checkpoint": st.get("checkpoint", src.name),
+                       "git_commit": git_commit()}}
+    atomic_write_json(meta, info)
+    return {"scenario": scenario, "algo": algo, "cell": cell_id, "env_steps": info["counters"]["env_steps"],
+            "success_rate": ev.get("success_rate"), "completion_rate": ev.get("completion_rate"),
+            "weights": str(weights), "config": str(meta), "bytes": weights.stat().st_size}
