@@ -8,4 +8,13 @@ from emts.envs import register_envs as _register_envs
 
 _register_envs()
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "load_agent"]
+
+
+def __getattr__(name: str):
+    # emts.load_agent without importing torch at ``import emts`` (the CLI's --help stays instant)
+    if name == "load_agent":
+        from emts.api import load_agent
+
+        return load_agent
+    raise AttributeError(f"module 'emts' has no attribute {name!r}")

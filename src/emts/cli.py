@@ -22,6 +22,7 @@ _AREAS = [
     ("emts.search.bench", False, True),
     ("emts.training.cli", True, True),
     ("emts.evaluation.figures", True, False),
+    ("emts.evaluation.render", True, False),
     ("emts.experiments.cli", True, False),
     ("emts.pipeline", True, False),
 ]
