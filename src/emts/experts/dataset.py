@@ -22,6 +22,7 @@ key                    dtype, shape                meaning
 ``road``               str [L]                     road id after step t (lane changes = index changes on one road)
 ``heading_rad``        float32 [L]                 (optional) ego world heading when ``obs[t]`` was seen
 ``expert_control``     bool [L]                    (optional, mixed-control datasets) the expert drove step t
+``final_obs``, ...     uint8 [5, 84, 84], float32  (optional) observation, speed and heading after the last step
 ``seed`` ... scalars   0-d arrays                  see :data:`OUTCOME_KEYS`
 =====================  ==========================  =============================================
 
@@ -60,6 +61,8 @@ EPISODE_DIR = "episodes"
 OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
                 "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
 OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
+# (optional, per episode) the state after the last step: Minari's observations include it (emts.experts.minari_io)
+FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ())}
 ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
               "speed_mps": (np.float32, ()), "dones": (np.bool_, ()), "front_dist_m": (np.float32, ()),
               "lane_index": (np.int16, ()), "road": (None, ())}
@@ -149,6 +152,8 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
         "lane_index": np.asarray(lanes, np.int16),
         "road": np.asarray(roads, dtype=str),
         "heading_rad": np.asarray(headings, np.float32),
+        "final_obs": np.asarray(obs, np.uint8), "final_speed_mps": np.float32(speed),
+        "final_heading_rad": np.float32(env.vehicle.heading_theta),
         "seed": int(seed), "success": bool(info["success"]), "crash": bool(info["crash"]),
         "out_of_road": bool(info["out_of_road"]), "timeout": bool(info["timeout"]),
         "route_completion": float(info["route_completion"]), "length": n, "episode_return": float(info["return"]),
@@ -164,7 +169,7 @@ def write_episode(root: str | Path, ep: dict[str, Any]) -> Path:
 
     path = episode_path(root, ep["seed"])
     arrays = {k: np.asarray(ep[k]) for k in list(ARRAY_KEYS) + list(OUTCOME_KEYS)}
-    arrays.update({k: np.asarray(ep[k]) for k in OPTIONAL_ARRAY_KEYS if k in ep})
+    arrays.update({k: np.asarray(ep[k]) for k in (*OPTIONAL_ARRAY_KEYS, *FINAL_KEYS) if k in ep})
     arrays["format_version"] = np.asarray(FORMAT_VERSION)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -206,6 +211,9 @@ def read_episode(path: str | Path, arrays: bool = True) -> dict[str, Any]:
             for k in OPTIONAL_ARRAY_KEYS:
                 if k in keys:
                     out[k] = z[k]
+            for k in FINAL_KEYS:
+                if k in keys and (arrays or k != "final_obs"):
+                    out[k] = z[k]
     except UserError:
         raise
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zipfile.LargeZipFile) as exc:
@@ -219,6 +227,9 @@ def read_episode(path: str | Path, arrays: bool = True) -> dict[str, Any]:
         a = out[k]
         if a.shape != (n, *shape) or (dtype is not None and a.dtype != dtype):
             raise _corrupt(path, f"{k} has shape {a.shape} {a.dtype}, expected {(n, *shape)}")
+    for k, (dtype, shape) in FINAL_KEYS.items():
+        if k in out and (out[k].shape != shape or out[k].dtype != dtype):
+            raise _corrupt(path, f"{k} has shape {out[k].shape} {out[k].dtype}, expected {shape}")
     if n < 1 or not out["dones"][-1] or out["dones"][:-1].any():
         raise _corrupt(path, "episode boundary flags are inconsistent")
     if int(out["seed"]) != int(path.stem):
@@ -286,6 +297,18 @@ class DemoDataset:
 
     def __len__(self) -> int:
         return len(self.episodes)
+
+
+def load_demonstrations(root: str | Path):
+    """The expert dataset at ``root``: this npz layout (:class:`DemoDataset`) or a Minari copy
+    (:class:`emts.experts.minari_io.MinariDemos`, same interface); what every reader opens."""
+    root = Path(root)
+    if not (root / MANIFEST).is_file():
+        from emts.experts.minari_io import MinariDemos, find_minari
+
+        if find_minari(root) is not None:
+            return MinariDemos.open(root)
+    return DemoDataset.open(root)
 
 
 # -- collection -------------------------------------------------------------------------------

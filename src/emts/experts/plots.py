@@ -46,12 +46,12 @@ def bev_rgb(obs: np.ndarray) -> np.ndarray:
 
 def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, stride: int = 5, val_share: float = 0.2):
     """Validation-split windows of each dataset: obs, speed, actions, label (dataset expert), episode key."""
-    from emts.experts.dataset import DemoDataset
+    from emts.experts.dataset import load_demonstrations
     from emts.experts.train import episode_windows, is_validation
 
     obs, speed, acts, expert, episode, steps = [], [], [], [], [], []
     for d in dirs:
-        ds = DemoDataset.open(d)
+        ds = load_demonstrations(d)
         seeds = [s for s in ds.seeds if is_validation(ds.scenario, s, val_share)] or ds.seeds[-1:]
         for s in seeds[:episodes_per_dataset]:
             ep = ds.load(s)

@@ -91,9 +91,9 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
     """Train and validation windows pooled over datasets of one expert."""
     from tqdm import tqdm
 
-    from emts.experts.dataset import DemoDataset
+    from emts.experts.dataset import load_demonstrations
 
-    dsets = [DemoDataset.open(d) for d in dirs]
+    dsets = [load_demonstrations(d) for d in dirs]  # npz or Minari
     experts = sorted({d.expert for d in dsets})
     if len(experts) != 1:
         raise UserError(f"one encoder per expert: the datasets hold {experts}; pass the datasets of one expert")

@@ -147,6 +147,7 @@ def toy_demos(toy_cfg, episodes: int, seed_start: int = 3_000_000) -> Demos:
 def demo_roots(dirs: tuple[str, ...], scenario: str) -> list[Path]:
     """The dataset dirs to read (``dirs``, or all of ``runs/experts/data/*/<scenario>/``); UserError if none."""
     from emts.experts.dataset import MANIFEST
+    from emts.experts.minari_io import find_minari
 
     roots = [Path(d) for d in dirs] or sorted(p.parent for p in Path("runs/experts/data").glob(f"*/{scenario}/{MANIFEST}"))
     hint = ("run `emts experts collect` first (datasets go to runs/experts/data/<expert>/<scenario>/) or pass "
@@ -154,17 +155,17 @@ def demo_roots(dirs: tuple[str, ...], scenario: str) -> list[Path]:
     if not roots:
         raise UserError(f"--algo efficient-imitate needs expert demonstrations for {scenario} and none were found; {hint}")
     for root in roots:
-        if not (root / MANIFEST).is_file():
+        if not (root / MANIFEST).is_file() and find_minari(root) is None:
             raise UserError(f"config key 'imitation.data': {root} is not an expert dataset; {hint}")
     return roots
 
 
 def dataset_demos(dirs: tuple[str, ...], scenario: str) -> Demos:
-    from emts.experts.dataset import DemoDataset
+    from emts.experts.dataset import load_demonstrations
 
     episodes = []
     for root in demo_roots(dirs, scenario):
-        ds = DemoDataset.open(root)
+        ds = load_demonstrations(root)  # npz or Minari
         if ds.scenario != scenario:
             raise UserError(f"config key 'imitation.data': {root} holds {ds.scenario} demonstrations, this run trains "
                             f"on {scenario}")
