@@ -26,7 +26,22 @@ def cmd_collect(args) -> int:
     if manifest["missing_seeds"]:
         print(f"missing seeds (worker failures; rerun to retry): {manifest['missing_seeds']}")
         return 1
+    if args.format == "minari":
+        return _export(args.out, str(Path(args.out) / "minari"), None, None)
     return 0
+
+
+def _export(data: str, out: str, name: str | None, decoder: str | None) -> int:
+    from emts.experts.minari_io import export_minari
+
+    r = export_minari(data, out, name, decoder)
+    print(f"Minari dataset {r['dataset_id']}: {r['episodes']} episodes, {r['steps']} steps -> {r['path']} "
+          f"(read it with MINARI_DATASETS_PATH={r['root']} and minari.load_dataset('{r['dataset_id']}'))")
+    return 0
+
+
+def cmd_export(args) -> int:
+    return _export(args.data, args.out, args.dataset_id, args.decoder)
 
 
 def cmd_summary(args) -> int:
@@ -137,8 +152,19 @@ def register(sub) -> None:
     c.add_argument("--expert-share", type=float, default=0.5,
                    help="mixed control: chance that the expert takes over at each learner decision")
     c.add_argument("--takeover-steps", type=int, default=20, help="mixed control: steps the expert drives once it takes over")
+    c.add_argument("--format", choices=("npz", "minari"), default="npz",
+                   help="minari: also write the dataset as a Minari dataset under DIR/minari/ (emts experts export)")
     add_config_args(c, EnvConfig, prefix="env.")
     c.set_defaults(func=cmd_collect)
+
+    x = es.add_parser("export", help="write an npz dataset as a Minari dataset (with best-fit latents in its infos)",
+                      description="Writes OUT/emts/<scenario>-<expert>-v0/data/ (HDF5, lossless); OUT is a Minari "
+                                  "datasets root: MINARI_DATASETS_PATH=OUT, minari.load_dataset(ID).")
+    x.add_argument("data", metavar="DIR", help="an npz dataset directory (emts experts collect)")
+    x.add_argument("--out", required=True, help="Minari datasets root to write into")
+    x.add_argument("--dataset-id", default=None, help="Minari dataset id (default emts/<scenario>-<expert>-v0)")
+    x.add_argument("--decoder", default=None, help="skill VAE checkpoint for the best-fit latents (default: the shipped one)")
+    x.set_defaults(func=cmd_export)
 
     s = es.add_parser("summary", help="outcomes and driving-style metrics of datasets (validates every file)")
     s.add_argument("dirs", nargs="+", metavar="DIR")
