@@ -1,35 +1,12 @@
-# The longer highway run behind docs/curves/emts_highway.{csv,png} (session 4: run v6, 100 k env
-# steps in about 35 min alone on the 2-core machine, then resumed to 240 k with --env-steps;
-# docs/training.md, "The longer highway run"):
+# The longer highway run behind docs/curves/emts_highway.{csv,png}: configs/emts_highway_dagger.yaml
+# with the first shipped expert encoders (behaviour cloning, not DAgger), no reserved prior for
+# the primitives and Q = 0 for unvisited children (100 k env steps in about 35 min on 2 cores):
 #   nice -n 10 emts train --config configs/emts_highway.yaml --out runs/emts_highway
 # (resume an interrupted run with: emts train --resume runs/emts_highway)
-algo: emts
-scenario: highway
-env_steps: 100000
-seed: 0
-network:
-  action_embedding: 64   # the skill enters the dynamics as 64 features, not 3 raw inputs
-  speed_input: true      # the representation gets the ego speed, as the decoder and the encoders do
-  log_std_min: -2.0      # keeps f's components from collapsing to the std floor
+base: emts_highway_dagger.yaml
 experts:
-  alpha: {start: 0.5, end: 0.1, decay_steps: 300000}
-  gamma: {start: 0.5, end: 0.0, decay_steps: 300000}
-  normalize_prior_terms: true   # raw densities let a sharp f take all the prior mass
-  primitive_children: 4         # straight brake / hold / brake / accelerate children
-temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
-learner:
-  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
-  min_replay_decisions: 256
-selfplay:
-  workers: 4
-  groups: 2
-  random_child_fraction: 0.25   # execute a uniformly drawn root child in a quarter of self-play decisions
-eval:
-  every_env_steps: 10000
-  episodes: 24
-  workers: 2
-checkpoint:
-  every_env_steps: 10000
-log:
-  every_decisions: 200
-  export_curve: docs/curves/emts_highway
+  encoders: []               # the shipped encoders (src/emts/assets/experts/*.safetensors)
+  primitive_prior_share: 0.0
+search:
+  unvisited_value: zero
+log: {export_curve: docs/curves/emts_highway}

@@ -1,58 +1,15 @@
-# Session 7: configs/emts_highway_20kmh.yaml with a time-aware value: the representation also
-# gets [time left / time limit, route left] (network.progress_input), so a timeout can be seen
-# coming (Pardo et al. 2018). Why: without it the agent learned to stand still on a free road
-# (docs/training.md, "Session 6" and "Session 7").
-#
-# Session 6: the highway at the recalibrated passing limit (20 km/h mean over the route) with a
-# MuZero-length horizon and a firmer crash penalty (docs/training.md, "Session 6").
-# At 25 km/h even the overtaking expert (expert-aggressive) times out in 11 of the 17 routes it
-# finishes; at 20 km/h the lane-keeping follower (expert-cruise) still times out in 16 of its 21
-# finishes while the overtaker succeeds in 12 of 24 (README, "Time limits").
+# EMTS on the highway in the default dense traffic at the 20 km/h passing limit, with the
+# default recipe (its time-aware value: network.progress_input) except the braking primitives
+# a stopped car still gets (docs/curves/emts_highway_clock).
 #   emts train --config configs/emts_highway_clock.yaml --out runs/emts_highway_clock
 algo: emts
 scenario: highway
 env_steps: 100000
-seed: 0
 env:
   min_mean_speed_kmh: 20.0
-  reward:
-    crash: -5.0          # x c4 = -50: a collision costs about five skills of progress, not one
-    out_of_road: -5.0
-    timeout: -5.0        # ... and so does running out of time: a stalled car must not look safer than a crash
-network:
-  action_embedding: 64   # the skill enters the dynamics as 64 features, not 3 raw inputs
-  speed_input: true      # the representation gets the ego speed, as the decoder and the encoders do
-  progress_input: true   # ... and the clock: [time left fraction, route left fraction]
-  log_std_min: -2.0      # keeps f's components from collapsing to the std floor
+  reward: {crash: -5.0, out_of_road: -5.0, timeout: -5.0}
 experts:
-  encoders:               # the DAgger-trained encoders (docs/experts.md, "Mixed control")
-    - src/emts/assets/experts/dagger/expert-normal.safetensors
-    - src/emts/assets/experts/dagger/expert-aggressive.safetensors
-    - src/emts/assets/experts/dagger/expert-cruise.safetensors
-  alpha: {start: 0.5, end: 0.1, decay_steps: 300000}
-  gamma: {start: 0.5, end: 0.0, decay_steps: 300000}
-  normalize_prior_terms: true   # raw densities let a sharp f take all the prior mass
-  primitive_children: 4         # straight brake / hold / brake / accelerate children
-  primitive_prior_share: 0.2    # ... with a fifth of the root prior: under P_adj they get ~0 and are never visited
-search:
-  unvisited_value: parent       # an unvisited child scores its parent's value, not the tree's minimum (Q = 0)
-targets:
-  discount: 0.97         # per 1 s skill: MuZero's 0.997 per 0.1 s step; 0.9 (authors) sees only ~10 s ahead
-  td_steps: 5
-temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
-learner:
-  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
-  min_replay_decisions: 256
-selfplay:
-  workers: 4
-  groups: 2
-  random_child_fraction: 0.25   # execute a uniformly drawn root child in a quarter of self-play decisions
-eval:
-  every_env_steps: 10000
-  episodes: 24
-  workers: 2
-checkpoint:
-  every_env_steps: 10000
-log:
-  every_decisions: 200
-  export_curve: docs/curves/emts_highway_clock
+  primitive_stop_speed: 0.0   # keep the braking primitives when stopped
+eval: {every_env_steps: 10000, episodes: 24}
+checkpoint: {every_env_steps: 10000}
+log: {export_curve: docs/curves/emts_highway_clock}

@@ -1,40 +1,15 @@
-# The highway run with the DAgger-trained expert encoders (session 5): configs/emts_highway.yaml
-# with experts.encoders, experts.primitive_prior_share and search.unvisited_value set; docs/training.md, "Session 5".
-#   emts train --config configs/emts_highway_dagger.yaml --out runs/emts_highway_v9
+# EMTS on the highway with the DAgger-trained expert encoders at the scenario's default time
+# limit and reward, without the time-aware value and with the authors' horizon (discount 0.9,
+# td_steps 2) (docs/curves/emts_highway_dagger).
+#   emts train --config configs/emts_highway_dagger.yaml --out runs/emts_highway_dagger
 algo: emts
 scenario: highway
 env_steps: 100000
-seed: 0
 network:
-  action_embedding: 64   # the skill enters the dynamics as 64 features, not 3 raw inputs
-  speed_input: true      # the representation gets the ego speed, as the decoder and the encoders do
-  log_std_min: -2.0      # keeps f's components from collapsing to the std floor
+  progress_input: false
 experts:
-  encoders:               # the DAgger-trained encoders (docs/experts.md, "Mixed control")
-    - src/emts/assets/experts/dagger/expert-normal.safetensors
-    - src/emts/assets/experts/dagger/expert-aggressive.safetensors
-    - src/emts/assets/experts/dagger/expert-cruise.safetensors
-  alpha: {start: 0.5, end: 0.1, decay_steps: 300000}
-  gamma: {start: 0.5, end: 0.0, decay_steps: 300000}
-  normalize_prior_terms: true   # raw densities let a sharp f take all the prior mass
-  primitive_children: 4         # straight brake / hold / brake / accelerate children
-  primitive_prior_share: 0.2    # ... with a fifth of the root prior: under P_adj they get ~0 and are never visited
-search:
-  unvisited_value: parent       # an unvisited child scores its parent's value, not the tree's minimum (Q = 0)
-temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 30000}
-learner:
-  replay_ratio: 64       # one 64-unroll update per 1 s decision (an update costs ~0.09 s on one core)
-  min_replay_decisions: 256
-selfplay:
-  workers: 4
-  groups: 2
-  random_child_fraction: 0.25   # execute a uniformly drawn root child in a quarter of self-play decisions
-eval:
-  every_env_steps: 10000
-  episodes: 24
-  workers: 2
-checkpoint:
-  every_env_steps: 10000
-log:
-  every_decisions: 200
-  export_curve: docs/curves/emts_highway_dagger
+  primitive_stop_speed: 0.0
+targets: {discount: 0.9, td_steps: 2}
+eval: {every_env_steps: 10000, episodes: 24}
+checkpoint: {every_env_steps: 10000}
+log: {export_curve: docs/curves/emts_highway_dagger}

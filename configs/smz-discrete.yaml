@@ -1,12 +1,7 @@
-# Baseline smz-discrete on the highway (the trainer applies the same preset: emts.training.presets).
-#   emts train --config configs/smz-discrete.yaml --out runs/smz-discrete_highway
-# Per-step decisions: discount 0.99 per 0.1 s step (0.9 per second, as EMTS's 0.9 per 1 s skill),
+# Baseline smz-discrete on the highway; its algorithm preset (emts.training.algorithms) sets the
+# per-step horizon: discount 0.99 per 0.1 s step (0.9 per second, as EMTS's 0.9 per 1 s skill),
 # MuZero's td_steps 5 and unroll 5; paper search settings (K = 20 samples, 100 simulations).
+#   emts train --config configs/smz-discrete.yaml --out runs/smz-discrete_highway
 algo: smz-discrete
 scenario: highway
 env_steps: 1000000
-targets:
-  discount: 0.99
-  td_steps: 5
-  unroll_steps: 5
-  policy_target: visits

@@ -10,13 +10,8 @@ import torch
 
 from emts.networks.muzero import MuZeroNet, NetworkConfig
 from emts.search import SearchSettings, masked_softmax
-from emts.training.adapters import (
-    DISCRETE_LEVELS,
-    RootParams,
-    make_adapter,
-    root_prior,
-    sample_mixture,
-)
+from emts.training.adapters import DISCRETE_LEVELS, RootParams, root_prior, sample_mixture
+from emts.training.algorithms import make_adapter
 from emts.training.components import BoxGaussianExperts, RampControlDecoder
 from emts.training.toy import TOY_NETWORK
 
@@ -61,10 +56,10 @@ def _emts(alpha=0.5, gamma=0.5):
     return adapter, net, experts, RootParams(alpha, gamma)
 
 
-@pytest.mark.parametrize("space, expert_children", [("latent", False), ("pre_squash", True), ("pre_squash", False)])
-def test_emts_root_children_sources_prior_and_expert_density(space, expert_children):
+@pytest.mark.parametrize("space", ["latent", "pre_squash"])
+def test_emts_root_children_sources_prior_and_expert_density(space):
     adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
-    params = params._replace(density_space=space, expert_children=expert_children)
+    params = params._replace(density_space=space)
     obs = torch.zeros(64, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
@@ -78,9 +73,6 @@ def test_emts_root_children_sources_prior_and_expert_density(space, expert_child
     assert kids.actions.shape == (64, 20, 3) and np.abs(kids.actions).max() < 1
     sampled = kids.source[:, 2:]
     assert 0.4 < (sampled >= 0).mean() < 0.6  # alpha = 0.5 of the sampled children come from the experts
-    if expert_children:  # children 0 and 1 are the two experts' latents themselves
-        np.testing.assert_allclose(kids.actions[:, :2], np.broadcast_to(kids.expert_latents[:1], (64, 2, 3)), atol=1e-6)
-        np.testing.assert_array_equal(kids.source[:, :2], np.broadcast_to([0, 1], (64, 2)))
     np.testing.assert_allclose(kids.prior_logits, root_prior(log_f, log_e, params), rtol=1e-6)
     # p_ME with uniform weights m_n = 1/2
     np.testing.assert_allclose(kids.log_p_me, np.logaddexp(log_e[:, 0], log_e[:, 1]) - math.log(2), rtol=1e-5)
@@ -140,18 +132,18 @@ def test_expert_boost_ranks_the_expert_latent_first_only_in_pre_squash_space(spa
     adapter = make_adapter("emts", RampControlDecoder(), experts)
     torch.manual_seed(0)
     net = MuZeroNet(adapter.network_config(NetworkConfig(**TOY_NETWORK)))
-    params = RootParams(alpha=1.0, gamma=1.0, density_space=space, expert_children=True)  # P_adj = max_n pi_n
+    params = RootParams(alpha=1.0, gamma=1.0, density_space=space)  # P_adj = max_n pi_n
     obs = torch.zeros(32, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
         kids = adapter.root_children(net, out, obs, torch.zeros(32), 20, torch.Generator().manual_seed(0),
                                      np.random.default_rng(0), params)
-    top = np.argmax(kids.prior_logits, 1)
-    if expert_first:  # each expert's own latent is its density's peak
-        assert set(top) <= {0, 1}
+    top = kids.actions[np.arange(32), np.argmax(kids.prior_logits, 1)]  # [32, d]
+    nearest = np.linalg.norm(top[:, None] - kids.expert_latents, axis=-1).min(-1)  # [32]
+    if expert_first:  # each expert's own latent is its density's peak: the top child lies near one
+        assert np.median(nearest) < 0.5 and np.abs(top).max(-1).max() < 0.99
     else:  # on the box the most extreme sampled skill wins
-        assert not set(top) & {0, 1}
-        assert np.abs(kids.actions[np.arange(32), top]).max(-1).min() > 0.9
+        assert np.abs(top).max(-1).min() > 0.9
 
 
 def test_box_gaussian_expert_density_is_normalised_and_matches_samples():
@@ -187,7 +179,7 @@ def test_baseline_adapters_expand_and_map_actions(algo, k):
     assert kk == k
     with torch.inference_mode():
         out = net.initial_inference(torch.zeros(4, 1, 8, 8, dtype=torch.uint8))
-        actions, logits, valid = adapter.expand(net, out.policy, kk, torch.Generator().manual_seed(0))
+        actions, logits, valid = adapter.expand(net, out, kk, torch.Generator().manual_seed(0))
     assert actions.shape == (4, k, adapter.action_width)
     prior = masked_softmax(logits, valid)
     np.testing.assert_allclose(prior.sum(-1), 1.0)
@@ -253,10 +245,10 @@ def test_primitive_throttles_are_validated():
             from_dict(TrainConfig, {"experts": {"primitive_throttles": bad}}).validate()
 
 
-@pytest.mark.parametrize("expert_children, m", [(False, 3), (True, 4)])
-def test_primitive_children_fill_the_last_root_slots(expert_children, m):
+@pytest.mark.parametrize("m", [3, 4])
+def test_primitive_children_fill_the_last_root_slots(m):
     adapter, net, experts, params = _emts(alpha=0.5, gamma=0.3)
-    params = params._replace(expert_children=expert_children, primitive_children=m)
+    params = params._replace(primitive_children=m)
     obs, speeds = torch.zeros(2, 1, 8, 8, dtype=torch.uint8), torch.tensor([3.0, 8.0])
     with torch.inference_mode():
         out = net.initial_inference(obs)
@@ -264,8 +256,6 @@ def test_primitive_children_fill_the_last_root_slots(expert_children, m):
                                      np.random.default_rng(0), params)
     np.testing.assert_array_equal(kids.source[:, -m:], -2)
     np.testing.assert_allclose(kids.actions[:, -m:], adapter.primitives().latents(speeds.numpy())[:, :m])
-    if expert_children:
-        np.testing.assert_array_equal(kids.source[:, :2], [[0, 1], [0, 1]])
     assert (kids.source[:, :-m] != -2).all() and np.isfinite(kids.prior_logits).all()
     # with a reserved share the primitives hold exactly that mass, the others keep their ratios
     with torch.inference_mode():

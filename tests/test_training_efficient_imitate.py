@@ -60,7 +60,6 @@ def test_config_reaches_the_shared_search_unchanged():
 def test_children_come_from_policy_and_bc_heads_with_uniform_prior():
     from emts.training import build
     from emts.training.adapters import RootParams
-    from emts.training.efficient_imitate import bc_of
 
     cfg = toy_config()
     parts = build.build_parts(cfg)
@@ -72,9 +71,14 @@ def test_children_come_from_policy_and_bc_heads_with_uniform_prior():
         kids = ad.root_children(net, out, None, None, 8, gen, np.random.default_rng(0), RootParams())
         assert kids.actions.shape == (2, 8, 2) and np.all(kids.prior_logits == 0) and np.all(np.abs(kids.actions) < 1)
         rec = net.recurrent_inference(out.state, torch.zeros(2, 2))
-        assert torch.equal(bc_of(net, rec.policy), rec.bc_policy)  # expand finds the bc head
-        acts, logits, valid = ad.expand(net, rec.policy, 8, gen)
+        acts, logits, valid = ad.expand(net, rec, 8, gen)
         assert acts.shape == (2, 8, 2) and np.all(logits == 0) and valid is None
+        # expand reads the bc head from the whole output: a far-off bc head moves the last K_bc children only
+        far = rec._replace(bc_policy=torch.cat([rec.bc_policy[:, :1], torch.full_like(rec.bc_policy[:, 1:], 0.0)], 1))
+        far.bc_policy[:, 1:3] = 3.0  # component means at atanh^-1 -> tanh(3) ~ 0.995
+        far.bc_policy[:, 3:] = -6.0  # tiny spreads
+        a2, _, _ = ad.expand(net, far, 8, torch.Generator().manual_seed(0))
+        assert np.all(a2[:, 4:] > 0.99) and not np.all(a2[:, :4] > 0.99)
     assert ad.split(8) == (4, 4)
 
 

@@ -103,8 +103,8 @@ def test_store_writes_only_new_trajectories_and_restores_exactly(tmp_path):
 def test_bytes_per_decision_and_corrupt_file(tmp_path):
     buf = ReplayBuffer(SPEC, 4)
     # obs 35280 + action 12 + reward 4 + value 4 + children 240 + visits 80 + valid 20 + steps 2
-    # + log_p_me 80 + expert latents 36 + index 18 (end 8, terminal 1, bootstrap 4, live 1, value estimate 4)
-    assert buf.bytes_per_decision() == 35280 + 12 + 4 + 4 + 240 + 80 + 20 + 2 + 80 + 36 + 18
+    # + log_p_me 80 + expert latents 36 + index 14 (end 8, terminal 1, bootstrap 4, live 1)
+    assert buf.bytes_per_decision() == 35280 + 12 + 4 + 4 + 240 + 80 + 20 + 2 + 80 + 36 + 14
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     with pytest.raises(UserError, match="corrupt"):

@@ -120,28 +120,6 @@ def test_progress_input_end_to_end(tmp_path):
         agent.act(env._obs(), None)
 
 
-def test_network_bootstrap_refreshes_the_replay_values_during_training(tmp_path):
-    import torch
-
-    from emts.training.trainer import Trainer
-
-    cfg = toy_config(env_steps=3000, eval={"episodes": 2}, targets={"bootstrap": "network", "refresh_every_decisions": 50})
-    tr = Trainer.create(cfg, tmp_path / "run")
-    res = tr.run()
-    # the loop refreshed within the last interval (+ one round of decisions)
-    assert res.counters.learner_steps > 0 and tr._refreshed_at is not None
-    assert 0 <= res.counters.decisions - tr._refreshed_at < 50 + 16
-    d = tr.replay.data
-    live = np.flatnonzero(d["live"])
-    assert tr.refresh_replay_values() == len(live)
-    with torch.inference_mode():
-        tr.net.eval()
-        v = tr.net.initial_inference(torch.from_numpy(d["obs"][live])).value.numpy()
-    np.testing.assert_allclose(d["value_estimate"][live], v, rtol=1e-5, atol=1e-5)
-    assert np.abs(v - d["root_value"][live]).max() > 0.1  # the search values are not what is read
-    tr.close()
-
-
 @pytest.mark.parametrize("algo", ["muzero", "smz-discrete", "smz-continuous"])
 def test_baselines_train_on_the_toy_task(tmp_path, algo):
     from emts.training.agent import load_trained_agent
@@ -305,7 +283,7 @@ def test_metadrive_highway_smoke_run(tmp_path):
     assert json.loads(r.stdout)["agent_overrides"] == ["search.num_simulations=1", "experts.prior_correction=sampled_muzero"]
     from emts.training.agent import load_trained_agent
 
-    agent = load_trained_agent(run, {"search": {"num_simulations": 3}, "experts": {"expert_children": True}})
+    agent = load_trained_agent(run, {"search": {"num_simulations": 3}, "experts": {"primitive_children": 2}})
     assert agent.actor.settings.num_simulations == 3
     assert load_trained_agent(run).actor.settings.num_simulations == 20
     r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--agent", "search.bogus=1")

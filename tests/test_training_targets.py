@@ -83,28 +83,6 @@ def test_unroll_batch_carries_the_speed_at_its_start_only_when_stored():
     assert make_unroll_batch(plain, np.array([0]), unroll=2, discount=0.9, td_steps=2).speed is None
 
 
-def test_network_bootstrap_reads_the_refreshed_values():
-    buf = ReplayBuffer(_spec(), 16)
-    buf.add(_traj([1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0], terminal=True))
-    np.testing.assert_array_equal(buf.data["value_estimate"][:4], [10, 20, 30, 40])  # the search values on add
-    seen = []
-
-    def value_fn(obs, speed, progress):
-        seen.append(len(obs))
-        return 100.0 + obs[:, 0, 0, 0].astype(np.float32)  # obs of decision i holds i: value 100 + i
-
-    assert buf.refresh_values(value_fn, chunk=3) == 4 and seen == [3, 1]
-    search = make_unroll_batch(buf, np.array([0]), unroll=1, discount=0.5, td_steps=2)
-    net = make_unroll_batch(buf, np.array([0]), unroll=1, discount=0.5, td_steps=2, bootstrap="network")
-    # v_0 = 1 + 0.5 * 2 + 0.25 * v_2; v_1 = 2 + 0.5 * 3 + 0.25 * v_3
-    np.testing.assert_allclose(search.values[0], [1 + 1 + 0.25 * 30, 2 + 1.5 + 0.25 * 40])
-    np.testing.assert_allclose(net.values[0], [1 + 1 + 0.25 * 102, 2 + 1.5 + 0.25 * 103])
-    # a new trajectory written over old positions starts from its own search values again
-    buf.add(_traj([1.0] * 12, [7.0] * 12, terminal=True))
-    buf.add(_traj([1.0] * 4, [5.0] * 4, terminal=True))  # wraps to the start
-    np.testing.assert_array_equal(buf.data["value_estimate"][:4], [5, 5, 5, 5])
-
-
 def test_posterior_target_hand_computed_through_the_unroll_path():
     visits = [3, 1, 0]
     p_me = [0.2, 0.5, 0.3]
@@ -140,35 +118,32 @@ def test_policy_targets_respect_invalid_children_and_no_experts():
 
 
 def test_shipped_training_configs_load():
+    """configs/ files load as `emts train --config` reads them; the demo reads configs/demo.yaml,
+    which names the embedded base `demo` (the one copy of the demo's settings)."""
     from pathlib import Path
+    from types import SimpleNamespace
 
-    from emts.config import from_dict, read_yaml
-    from emts.training.config import TrainConfig
-    from emts.training.demo import DEMO_CONFIG, demo_config
+    from emts.config import read_yaml, to_dict
+    from emts.training.cli import load_train_config
+    from emts.training.demo import demo_config
 
     root = Path(__file__).parents[1] / "configs"
     for name in ("demo", "toy", "emts_highway", "muzero", "smz-discrete", "smz-continuous"):
-        cfg = from_dict(TrainConfig, read_yaml(root / f"{name}.yaml"))
+        cfg = load_train_config(SimpleNamespace(config_file=str(root / f"{name}.yaml")))
         assert cfg.algo in ("emts", "muzero", "smz-discrete", "smz-continuous")
-    assert read_yaml(root / "demo.yaml") == DEMO_CONFIG  # the embedded default is the shipped file
+    assert read_yaml(root / "demo.yaml")["base"] == "demo"
+    assert to_dict(demo_config()) == to_dict(demo_config(root / "does-not-exist.yaml"))  # the wheel's fallback
     assert demo_config().scenario == "highway"
 
 
 def test_preset_merge_never_aliases_the_presets():
-    from emts.training.presets import TOY_PRESET, merge, preset_for
+    from emts.training.presets import merge, preset_for
+    from emts.training.scenarios import TRAINING_SCENARIOS
 
     d = preset_for("emts", "toy")
     d["search"]["num_simulations"] = 999
-    assert TOY_PRESET["search"]["num_simulations"] == 16
+    assert TRAINING_SCENARIOS["toy"].preset["search"]["num_simulations"] == 16
     m = merge({"a": {"b": 1}}, {"a": {"c": 2}, "d": [1]})
     assert m == {"a": {"b": 1, "c": 2}, "d": [1]}
 
 
-def test_toy_yaml_mirrors_the_toy_preset():
-    from pathlib import Path
-
-    from emts.config import read_yaml
-    from emts.training.presets import TOY_PRESET
-
-    data = read_yaml(Path(__file__).parents[1] / "configs" / "toy.yaml")
-    assert {k: v for k, v in data.items() if k != "scenario"} == TOY_PRESET

@@ -337,9 +337,10 @@ def make_collect_driver(expert: str, mixed: dict[str, Any] | None):
     driver = make_driver(expert)
     if mixed is None:
         return driver
-    from emts.evaluation.agents import make_agent
+    from emts.experts.encoder_agent import EncoderAgent
 
-    learner = make_agent(mixed["learner"] if mixed["learner"].startswith("encoder:") else f"encoder:{mixed['learner']}")
+    spec = mixed["learner"]
+    learner = EncoderAgent.load(spec.split(":", 1)[1] if spec.startswith("encoder:") else spec)
     return MixedControlDriver(driver, learner, mixed["expert_share"], mixed["takeover_steps"])
 
 

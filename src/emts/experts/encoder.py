@@ -27,6 +27,7 @@ is from the expert's actual next T actions in the latent space the search sample
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 from typing import Any, Sequence
@@ -222,3 +223,29 @@ def load_encoder(path: str | Path) -> ExpertEnsemble:
     if not all(torch.isfinite(v).all() for v in bank.state_dict().values()) or not torch.isfinite(sigma).all():
         raise UserError(f"checkpoint {path} holds NaN/inf values; re-train it")
     return ExpertEnsemble(bank, sigma, [meta.get("expert", Path(path).stem)], [meta])
+
+
+# -- the frozen skill decoder the encoders are trained against --------------------------------
+def decoder_sha(decoder) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(decoder.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def freeze_decoder(decoder):
+    decoder.eval()
+    for p in decoder.parameters():
+        p.requires_grad_(False)
+    return decoder
+
+
+def resolve_decoder(path: str | None = None):
+    """The frozen skill decoder: the shipped one, or the one in a skill-VAE checkpoint."""
+    try:
+        from emts.skills.vae import load_default_decoder, load_skill_model
+    except ImportError:
+        raise UserError("the skill decoder (emts.skills) is not available in this build") from None
+    dec = load_skill_model(path).decoder if path else load_default_decoder()
+    return freeze_decoder(dec)

@@ -24,8 +24,7 @@ class EncoderAgent:
 
     @classmethod
     def load(cls, path: str | Path, decoder_path: str | None = None) -> "EncoderAgent":
-        from emts.experts.encoder import DEFAULT_EXPERTS, default_checkpoint, load_encoder
-        from emts.experts.train import decoder_sha, resolve_decoder
+        from emts.experts.encoder import DEFAULT_EXPERTS, decoder_sha, default_checkpoint, load_encoder, resolve_decoder
 
         p = Path(path)
         if not p.exists() and str(path) in DEFAULT_EXPERTS:

@@ -18,7 +18,6 @@ Reported (``metrics``, also stored in the checkpoint):
 from __future__ import annotations
 
 import csv
-import hashlib
 import time
 import zlib
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ import torch
 
 from emts.config import param
 from emts.errors import UserError
+from emts.experts.encoder import decoder_sha, freeze_decoder, resolve_decoder  # noqa: F401 (also imported from here)
 
 
 @dataclass(frozen=True)
@@ -132,21 +132,6 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
     info = {"expert": experts[0], "datasets": [str(d.root) for d in dsets], "split": split,
             "train_windows": len(train), "val_windows": len(val)}
     return train, val, info
-
-
-def decoder_sha(decoder) -> str:
-    h = hashlib.sha256()
-    for k, v in sorted(decoder.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
-def _freeze(decoder):
-    decoder.eval()
-    for p in decoder.parameters():
-        p.requires_grad_(False)
-    return decoder
 
 
 def _batched(n: int, bs: int):
@@ -253,7 +238,7 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
     from emts.utils.torchsetup import setup_torch
     setup_torch(cfg.threads)
     torch.manual_seed(cfg.seed)
-    decoder = _freeze(decoder)
+    decoder = freeze_decoder(decoder)
     bank = EncoderBank(1, decoder.latent_dim, cfg.hidden, cfg.dropout)
     opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, -(-len(train) // cfg.batch_size))
@@ -303,16 +288,6 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
     if best_state is not None:
         bank.load_state_dict(best_state)
     return bank.eval(), history
-
-
-def resolve_decoder(path: str | None = None):
-    """The frozen skill decoder: the shipped one, or the one in a skill-VAE checkpoint."""
-    try:
-        from emts.skills.vae import load_default_decoder, load_skill_model
-    except ImportError:
-        raise UserError("the skill decoder (emts.skills) is not available in this build") from None
-    dec = load_skill_model(path).decoder if path else load_default_decoder()
-    return _freeze(dec)
 
 
 def run_training(dirs: Sequence[str], out: str | Path, cfg: EncoderTrainConfig, decoder_path: str | None = None,

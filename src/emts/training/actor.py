@@ -76,7 +76,7 @@ class Actor:
     def _recurrent_fn(self, params, rng, action: np.ndarray, embedding: np.ndarray):
         net, adapter = self.net, self.adapter
         out = net.recurrent_inference(torch.from_numpy(embedding), adapter.net_action(torch.from_numpy(action)))
-        actions, logits, valid = adapter.expand(net, out.policy, self.k, self.gen)
+        actions, logits, valid = adapter.expand(net, out, self.k, self.gen)
         b = action.shape[0]
         ones = self._ones.get(b)
         if ones is None:

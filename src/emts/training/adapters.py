@@ -18,9 +18,9 @@ muzero         index of 49 (1)       1           all 49 actions, prior softmax(l
 Discrete actions are 7 throttle levels x 7 steer levels in [-1, 1] (paper, baselines);
 index ``i`` is throttle ``levels[i // 7]``, steer ``levels[i % 7]``.
 
-Hooks for EfficientImitate (added later): a subclass can override ``expand`` (policy +
-behaviour-cloning children with a uniform prior), and the network's discriminator reward
-head already gives the search ``-log(1 - sigmoid(D))``.
+``expand`` receives the whole network output of the new node, so an adapter reads any head
+(EfficientImitate: children from the policy and the behaviour-cloning heads). The adapters
+are registered with their algorithms in :mod:`emts.training.algorithms`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from emts.networks.distributions import ATANH_CLIP, safe_atanh, tanh_log_det
+from emts.networks.distributions import safe_atanh, tanh_log_det
 from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
 from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
 from emts.search import (
@@ -55,7 +55,6 @@ class RootParams(NamedTuple):
     normalize_terms: bool = False
     expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
-    expert_children: bool = False  # the first N root children are the experts' latents themselves
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
     primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
@@ -90,12 +89,13 @@ class ActionAdapter:
     def root_children(self, net: MuZeroNet, out: NetOutput, obs: Tensor, speeds: Tensor, k: int, gen: torch.Generator,
                       rng: np.random.Generator, params: RootParams) -> RootChildren:
         """The K children of the B roots (obs [B, C, H, W] uint8, speeds [B] m/s)."""
-        actions, logits, valid = self.expand(net, out.policy, k, gen)
+        actions, logits, valid = self.expand(net, out, k, gen)
         return RootChildren(actions, logits, valid)
 
-    def expand(self, net: MuZeroNet, policy: Tensor, k: int, gen: torch.Generator
+    def expand(self, net: MuZeroNet, out: NetOutput, k: int, gen: torch.Generator
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Children of new nodes: ``(actions [B, K, A] float32, prior_logits [B, K], valid [B, K] | None)``."""
+        """Children of B new nodes from their network output ``out`` (every head):
+        ``(actions [B, K, A] float32, prior_logits [B, K], valid [B, K] | None)``."""
         raise NotImplementedError
 
     def net_action(self, action: Tensor) -> Tensor:
@@ -129,7 +129,8 @@ def sample_mixture(policy: Tensor, num_components: int, dim: int, k: int, gen: t
 
 
 class _ContinuousAdapter(ActionAdapter):
-    def expand(self, net, policy, k, gen):
+    def expand(self, net, out, k, gen):
+        policy = out.policy
         spec = net.policy_spec
         actions = sample_mixture(policy, spec.num_components, spec.action_dim, k, gen, spec.squash)
         # beta = pi: Sampled MuZero's prior (beta_hat / beta) pi is 1/K per sample (uniform logits)
@@ -158,8 +159,6 @@ class LatentSkillAdapter(_ContinuousAdapter):
     def root_children(self, net, out, obs, speeds, k, gen, rng, params):
         """K samples from ``alpha mean_n pi_n + (1 - alpha) f``; prior from ``P_adj`` (see ``root_prior``).
 
-        ``params.expert_children``: the first min(N, K) children are the N experts' latents
-        themselves (the authors' code), so the search always sees each expert's proposal.
         ``params.primitive_children = M``: the last M children are straight speed profiles at
         the current speed (hard brake, hold, brake, accelerate; :mod:`emts.training.primitives`),
         skills the experts and f in practice never propose.
@@ -175,15 +174,10 @@ class LatentSkillAdapter(_ContinuousAdapter):
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
         z, source = emts_root_sampling_mixture(net_z.numpy(), exp_z.numpy(), params.alpha, rng)
         z = np.ascontiguousarray(z, dtype=np.float32)
-        if params.expert_children:
-            n = min(int(latents.shape[1]), k)
-            z[:, :n] = np.clip(latents[:, :n].numpy(), -ATANH_CLIP, ATANH_CLIP)
-            source = source.copy()
-            source[:, :n] = np.arange(n)
         valid = None
         if params.primitive_children:
             table = self.primitives(params.primitive_throttles)
-            m = min(int(params.primitive_children), table.num_primitives, k - (int(latents.shape[1]) if params.expert_children else 0))
+            m = min(int(params.primitive_children), table.num_primitives, k)
             if m > 0:
                 z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
                 source = source.copy()
@@ -308,10 +302,10 @@ class FullExpansionAdapter(_DiscreteAdapter):
     def num_children(self, k: int) -> int:
         return self.num_actions
 
-    def expand(self, net, policy, k, gen):
-        b = policy.shape[0]
+    def expand(self, net, out, k, gen):
+        b = out.policy.shape[0]
         actions = np.broadcast_to(np.arange(self.num_actions, dtype=np.float32)[None, :, None], (b, self.num_actions, 1))
-        return actions, policy.double().numpy(), None
+        return actions, out.policy.double().numpy(), None
 
 
 class SampledDiscreteAdapter(_DiscreteAdapter):
@@ -320,8 +314,8 @@ class SampledDiscreteAdapter(_DiscreteAdapter):
 
     name = "smz-discrete"
 
-    def expand(self, net, policy, k, gen):
-        idx, logp = net.sample_children(policy, k, gen, replacement=True)
+    def expand(self, net, out, k, gen):
+        idx, logp = net.sample_children(out.policy, k, gen, replacement=True)
         lp = logp.double().numpy()
         logits, valid = sampled_muzero_prior(lp, lp, idx.numpy(), duplicates="merge")
         return idx.numpy().astype(np.float32)[..., None], logits, valid
@@ -335,21 +329,3 @@ def _zeros(b: int, k: int) -> np.ndarray:
     if z is None:
         z = _ZEROS[(b, k)] = np.zeros((b, k))  # shared: the search only reads prior logits
     return z
-
-
-def make_adapter(algo: str, decoder=None, experts=None, bc_fraction: float = 0.5) -> ActionAdapter:
-    from emts.errors import UserError
-
-    if algo == "emts":
-        return LatentSkillAdapter(decoder, experts)
-    if algo == "smz-continuous":
-        return ContinuousActionAdapter()
-    if algo == "smz-discrete":
-        return SampledDiscreteAdapter()
-    if algo == "muzero":
-        return FullExpansionAdapter()
-    if algo == "efficient-imitate":
-        from emts.training.efficient_imitate import EfficientImitateAdapter
-
-        return EfficientImitateAdapter(bc_fraction)
-    raise UserError(f"unknown algo {algo!r}")

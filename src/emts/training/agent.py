@@ -117,7 +117,7 @@ def load_trained_agent(path: str | Path, overrides: dict | None = None) -> Train
     from emts.networks.muzero import MuZeroNet
     from emts.training import build
     from emts.training.actor import ActParams, Actor, search_settings
-    from emts.training.config import TrainConfig
+    from emts.training.config import TrainConfig, without_retired_options
     from emts.utils.torchsetup import setup_torch
 
     setup_torch(1)
@@ -126,7 +126,7 @@ def load_trained_agent(path: str | Path, overrides: dict | None = None) -> Train
         state = json.loads((ckpt / "state.json").read_text())
     except (OSError, ValueError):
         raise UserError(f"checkpoint state {ckpt / 'state.json'} is missing or corrupt") from None
-    cfg = from_dict(TrainConfig, state["config"])
+    cfg = from_dict(TrainConfig, without_retired_options(state["config"]))
     if overrides:
         from emts.config import to_dict
         from emts.training.presets import merge

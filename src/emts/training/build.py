@@ -1,107 +1,81 @@
-"""Factories shared by the trainer, the trained-agent loader and the benchmarks."""
+"""Factories shared by the trainer, the trained-agent loader and the benchmarks: what a config
+means, read from the algorithm's and the scenario's records (``algorithms``, ``scenarios``)."""
 
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 from typing import Any, Callable, NamedTuple
 
 from emts.config import from_dict, to_dict
 from emts.errors import UserError
 from emts.networks.muzero import MuZeroNet, NetworkConfig
-from emts.training.adapters import ActionAdapter, RootParams, make_adapter
+from emts.training.adapters import ActionAdapter, RootParams
+from emts.training.algorithms import algorithm_of
 from emts.training.config import TrainConfig
 from emts.training.replay import ReplaySpec
+from emts.training.scenarios import scenario_of
 
 
 class Parts(NamedTuple):
     adapter: ActionAdapter
-    decoder: Any  # skill decoder (EMTS) or None
-    experts: Any  # expert ensemble (EMTS) or None
+    decoder: Any  # skill decoder (skill-space algorithms) or None
+    experts: Any  # expert ensemble (skill-space algorithms) or None
     network_config: NetworkConfig
 
 
 def build_parts(cfg: TrainConfig) -> Parts:
-    """Adapter (+ decoder and experts for EMTS) and the network config it implies."""
+    """Adapter (+ decoder and experts for a skill-space algorithm) and the network config it implies."""
+    algo, scenario = algorithm_of(cfg), scenario_of(cfg)
     decoder = experts = None
-    if cfg.algo == "emts":
-        from emts.training.components import load_decoder, load_experts
-
-        if cfg.is_toy:
-            from emts.training.components import RampControlDecoder
-
-            decoder = RampControlDecoder()  # the toy's dynamics are this decoder's bicycle
-        else:
-            decoder = load_decoder(cfg.skills.decoder)
-        if cfg.experts.source == "toy" and not cfg.is_toy:
-            raise UserError("config key 'experts.source': the toy experts read the toy task's observation; "
-                            "use auto, default or stand-in on MetaDrive")
-        experts = load_experts("toy" if cfg.is_toy else cfg.experts.source, cfg.toy, decoder, cfg.experts.encoders)
+    if algo.uses_skills:
+        decoder = scenario.decoder(cfg)
+        experts = scenario.experts(cfg, decoder)
         if cfg.experts.weights and len(cfg.experts.weights) != int(experts.num_experts):
             raise UserError(f"config key 'experts.weights': {len(cfg.experts.weights)} weights for "
                             f"{experts.num_experts} experts")
         if int(experts.latent_dim) != int(decoder.latent_dim):
             raise UserError(f"the experts give {experts.latent_dim}-d latents but the skill decoder takes "
                             f"{decoder.latent_dim}-d ones: train them against the same decoder")
-    for key in ("speed_input", "progress_input"):
-        if cfg.algo == "efficient-imitate" and getattr(cfg.network, key):
-            raise UserError(f"config key 'network.{key}': efficient-imitate's demonstration batches carry no "
-                            f"{key.split('_')[0]} yet; set it to false for this algorithm")
-    adapter = make_adapter(cfg.algo, decoder, experts, cfg.imitation.bc_children)
+    if algo.check is not None:
+        algo.check(cfg)
+    adapter = algo.make_adapter(cfg, decoder, experts)
     return Parts(adapter, decoder, experts, network_config(cfg, adapter))
 
 
 def network_config(cfg: TrainConfig, adapter: ActionAdapter) -> NetworkConfig:
-    base = cfg.network
-    if cfg.is_toy:
-        from emts.training.toy import TOY_NETWORK
-
-        base = dataclasses.replace(base, **TOY_NETWORK)
+    base = dataclasses.replace(cfg.network, **scenario_of(cfg).network)
     return from_dict(NetworkConfig, to_dict(adapter.network_config(base)), "network.")
 
 
 def obs_shape(cfg: TrainConfig) -> tuple[int, int, int]:
-    if cfg.is_toy:
-        from emts.training.toy import OBS_SHAPE
-
-        return OBS_SHAPE
-    from emts.envs.scenarios import OBS_SHAPE
-
-    return OBS_SHAPE
+    return scenario_of(cfg).obs_shape(cfg)
 
 
 def env_config(cfg: TrainConfig):
-    return dataclasses.replace(cfg.env, scenario=cfg.scenario) if not cfg.is_toy else cfg.env
+    return scenario_of(cfg).env_config(cfg)
 
 
 def env_fn(cfg: TrainConfig) -> Callable[[], Any]:
     """A picklable factory of one training/evaluation env."""
-    if cfg.is_toy:
-        from emts.training.toy import make_toy_env
-
-        return partial(make_toy_env, cfg.toy)
-    from emts.envs.scenarios import make_env
-
-    return partial(make_env, cfg.scenario, env_config(cfg))
+    return scenario_of(cfg).env_fn(cfg)
 
 
 def make_pool(cfg: TrainConfig, n: int):
-    """n envs: in this process for the toy task, else one MetaDrive worker process each."""
+    """n envs: in this process when the scenario's envs cost nothing (toy), else one worker process each."""
     from emts.training.selfplay import LocalEnvPool, ProcessEnvPool
 
     fn = env_fn(cfg)
-    if cfg.is_toy:
+    if scenario_of(cfg).in_process:
         return LocalEnvPool([fn] * n)
     return ProcessEnvPool(fn, n, timeout_s=cfg.selfplay.worker_timeout_s)
 
 
 def eval_seeds(cfg: TrainConfig) -> list[int]:
-    start = 1_000_000 if cfg.is_toy else cfg.env.eval_seed_start
-    return [start + i for i in range(cfg.eval.episodes)]
+    return scenario_of(cfg).eval_seeds(cfg)
 
 
 def train_seed_limit(cfg: TrainConfig) -> int:
-    return 1_000_000 if cfg.is_toy else cfg.env.train_seeds
+    return scenario_of(cfg).train_seed_limit(cfg)
 
 
 def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
@@ -116,7 +90,7 @@ def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:
     e = cfg.experts
     return RootParams(alpha=e.alpha.value(env_steps), gamma=e.gamma.value(env_steps), prior_correction=e.prior_correction,
                       normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
-                      density_space=e.density_space, expert_children=e.expert_children,
+                      density_space=e.density_space,
                       primitive_children=e.primitive_children, primitive_prior_share=e.primitive_prior_share,
                       primitive_throttles=tuple(e.primitive_throttles), primitive_stop_speed=e.primitive_stop_speed)
 

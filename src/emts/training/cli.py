@@ -36,21 +36,20 @@ class _LazyFlagsParser(argparse.ArgumentParser):
 
 
 def load_train_config(args, *, algo: str | None = None, scenario: str | None = None):
-    """TrainConfig = defaults < algo/scenario preset < --config YAML < flags."""
-    from emts.config import _set_nested, from_dict, overrides_from_args, parse_override, read_yaml
+    """TrainConfig = defaults < algo/scenario preset < --config YAML (after its base) < flags."""
+    from emts.config import _set_nested, from_dict, overrides_from_args, parse_override
     from emts.training.config import TrainConfig
     from emts.training.names import ALGOS, TRAIN_SCENARIOS
-    from emts.training.presets import merge, preset_for
+    from emts.training.presets import read_config_file, with_presets
 
-    yaml_data = read_yaml(args.config_file) if getattr(args, "config_file", None) else {}
+    yaml_data = read_config_file(args.config_file) if getattr(args, "config_file", None) else {}
     algo = algo or getattr(args, "algo", None) or yaml_data.get("algo", "emts")
     scenario = scenario or getattr(args, "scenario", None) or yaml_data.get("scenario", "highway")
     if algo not in ALGOS:
         raise UserError(f"unknown algo {algo!r}; choose one of: {', '.join(ALGOS)}")
     if scenario not in TRAIN_SCENARIOS:
         raise UserError(f"unknown scenario {scenario!r}; choose one of: {', '.join(TRAIN_SCENARIOS)}")
-    data = merge(preset_for(algo, scenario), yaml_data)
-    data["algo"], data["scenario"] = algo, scenario
+    data = with_presets(yaml_data, algo, scenario)
     for o in overrides_from_args(args, ""):
         _set_nested(data, *parse_override(o))
     for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads")):
@@ -75,10 +74,6 @@ def cmd_train(args) -> int:
         res = resume(args.resume, args.env_steps, log)
     else:
         cfg = load_train_config(args)
-        if cfg.algo == "efficient-imitate":
-            from emts.training.adapters import make_adapter
-
-            make_adapter(cfg.algo)  # raises the "not implemented yet" UserError
         out = Path(args.out) if args.out else Path("runs") / f"{cfg.algo}_{cfg.scenario}_seed{cfg.seed}"
         from emts.training.trainer import train
 
@@ -131,7 +126,9 @@ def cmd_bench_selfplay(args) -> int:
     from emts.training.bench import bench_selfplay
 
     cfg = load_train_config(args, scenario=args.scenario)
-    if cfg.is_toy:
+    from emts.training.scenarios import scenario_of
+
+    if scenario_of(cfg).in_process:
         raise UserError("bench selfplay compares with bare MetaDrive; choose highway, roundabout or intersection")
     cfg = replace(cfg, selfplay=replace(cfg.selfplay, workers=args.workers, groups=args.groups),
                   search=replace(cfg.search, num_simulations=args.simulations, num_samples=args.samples))

@@ -14,7 +14,7 @@ The stand-in decoder reads z as ``(throttle, steer at t=0, steer at t=T-1)`` wit
 ramped linearly; the stand-in experts are truncated Gaussians on the box around fixed
 "keep the lane at three speeds" latents (obs-independent), so the search and training
 plumbing runs on MetaDrive before the real encoders exist. The toy task has its own
-obs-dependent experts (:mod:`emts.training.toy`).
+obs-dependent experts (:mod:`emts.training.toy`, chosen by its scenario record).
 """
 
 from __future__ import annotations
@@ -221,16 +221,13 @@ def resolve_package_path(path):
     return p
 
 
-def load_experts(choice: str = "auto", toy_cfg=None, decoder: SkillDecoder | None = None,
+def load_experts(choice: str = "auto", decoder: SkillDecoder | None = None,
                  paths: tuple[str, ...] = ()) -> ExpertEnsembleLike:
-    """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``; ``toy``.
+    """``auto``: the shipped ExpertEnsemble if installed (else the stand-in); ``default``; ``stand-in``.
 
     ``paths``: encoder checkpoints to use instead of the shipped ones (``auto`` / ``default``).
-    The stand-in's latents are fitted to ``decoder`` (see :class:`ConstantExperts`)."""
-    if choice == "toy":
-        from emts.training.toy import ToyExperts
-
-        return ToyExperts(toy_cfg)
+    The stand-in's latents are fitted to ``decoder`` (see :class:`ConstantExperts`). The toy
+    task's experts come with its scenario record (:mod:`emts.training.scenarios`)."""
     if choice == "stand-in":
         return ConstantExperts(decoder)
     try:

@@ -83,9 +83,6 @@ class ExpertConfig:
         "space of the densities in P_adj, beta and p_ME: pre_squash = of atanh(z) (peaks at the expert's latent); "
         "latent = on the box (a wide squashed density peaks at the box edges)",
         choices=("pre_squash", "latent"))
-    expert_children: bool = param(False, "the first N root children are the N experts' latents themselves "
-                                  "(authors' code), the other K - N are sampled (off: on the toy task it locks the "
-                                  "search onto the experts and learning collapses; docs/training.md)")
     primitive_children: int = param(0, "the last M root children are straight speed profiles at the current speed "
                                     "(hard brake, hold, brake, accelerate, in that order; M <= 4): in the shipped "
                                     "skill space the experts and f never propose braking (docs/training.md)",
@@ -98,7 +95,7 @@ class ExpertConfig:
     primitive_stop_speed: float = param(0.0, "below this ego speed [m/s] the braking primitive children (target "
                                         "throttle < 0) are left out: a stopped car cannot brake, so they are copies of "
                                         "'hold', and a search that keeps the best of several noisy Q estimates favours "
-                                        "the skill with the most copies (docs/training.md, session 7); 0 = keep them",
+                                        "the skill with the most copies; 0 = keep them",
                                         low=0.0, high=30.0)
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
@@ -125,14 +122,6 @@ class TargetConfig:
                                   choices=("exp", "exp_normalized", "linear"))
     timeout_is_terminal: bool = param(True, "a timeout ends the episode in the value target (the time limit is part "
                                       "of the task and carries a penalty); false bootstraps through it")
-    bootstrap: str = param("search", "v_{t+n} of the value target: search = the root search value stored when the "
-                           "decision was collected (never updated); network = the current network's value of that "
-                           "observation, recomputed for the whole replay every refresh_every_decisions (reanalysed "
-                           "values: LightZero and EfficientZero bootstrap from a recent target network)",
-                           choices=("search", "network"))
-    refresh_every_decisions: int = param(1000, "with bootstrap=network: collected decisions between two refreshes of "
-                                         "the replay's values (a refresh costs one forward pass per stored decision)",
-                                         low=1)
 
 
 @dataclass(frozen=True)
@@ -252,6 +241,26 @@ class TrainConfig:
         if not 1 <= len(t) <= 4 or any(not -1.0 <= x <= 1.0 for x in t):
             raise UserError(f"config key 'experts.primitive_throttles': {list(t)} must be 1-4 mean throttles in [-1, 1]")
 
-    @property
-    def is_toy(self) -> bool:
-        return self.scenario == "toy"
+
+# Options that lost and were removed, with the only value a run may have used them at: a run
+# directory written before their removal still resumes and evaluates when it kept that value.
+RETIRED_OPTIONS: dict[tuple[str, str], object] = {
+    ("experts", "expert_children"): False,
+    ("targets", "bootstrap"): "search",
+    ("targets", "refresh_every_decisions"): None,  # any value: it only mattered with bootstrap=network
+}
+
+
+def without_retired_options(data: dict) -> dict:
+    """A stored run config (``config.json``, a checkpoint's state) with the retired options dropped;
+    UserError if the run used one of them at another value."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for (section, key), kept in RETIRED_OPTIONS.items():
+        sec = out.get(section)
+        if isinstance(sec, dict) and key in sec:
+            value = sec.pop(key)
+            if kept is not None and value != kept:
+                raise UserError(f"this run was trained with {section}.{key} = {value!r}, an option that has been "
+                                f"removed; continue it with the emts version that wrote it")
+    return out
+

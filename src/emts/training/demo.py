@@ -15,30 +15,6 @@ from pathlib import Path
 
 from emts.config import from_dict
 
-# The embedded default, identical to configs/demo.yaml (a test keeps them equal); used when the
-# repository's configs/ folder is not next to the package (an installed wheel).
-DEMO_CONFIG = {
-    "algo": "emts", "scenario": "highway", "env_steps": 24000, "seed": 0,
-    "env": {"traffic_density": 0.1, "min_mean_speed_kmh": 20.0,
-            "reward": {"crash": -5.0, "out_of_road": -5.0, "timeout": -5.0}},
-    "network": {"action_embedding": 64, "speed_input": True, "progress_input": True, "log_std_min": -2.0},
-    "experts": {
-        "encoders": [f"src/emts/assets/experts/dagger/{name}.safetensors"
-                     for name in ("expert-normal", "expert-aggressive", "expert-cruise")],
-        "alpha": {"start": 0.5, "end": 0.1, "decay_steps": 300000},
-        "gamma": {"start": 0.5, "end": 0.0, "decay_steps": 300000},
-        "normalize_prior_terms": True, "primitive_children": 4, "primitive_stop_speed": 1.5,
-        "primitive_prior_share": 0.2,
-    },
-    "search": {"num_simulations": 100, "num_samples": 20, "unvisited_value": "parent"},
-    "targets": {"discount": 0.97, "td_steps": 5},
-    "temperature": {"kind": "exponential", "start": 1.0, "end": 0.25, "half_life_steps": 30000},
-    "learner": {"replay_ratio": 64, "min_replay_decisions": 256},
-    "selfplay": {"workers": 4, "groups": 2, "random_child_fraction": 0.25},
-    "eval": {"every_env_steps": 8000, "episodes": 8, "workers": 2},
-    "checkpoint": {"every_env_steps": 8000},
-    "log": {"every_decisions": 100},
-}
 FINAL_EPISODES = 10
 
 
@@ -47,13 +23,15 @@ def repo_demo_yaml() -> Path:
 
 
 def demo_config(path: str | Path | None = None, **overrides):
-    from emts.config import read_yaml
+    """The demo's TrainConfig: ``path`` (default configs/demo.yaml, or the base ``demo`` it names
+    when the repository's configs/ is not next to the package, e.g. an installed wheel) read as
+    ``emts train --config`` reads it, plus ``overrides``."""
     from emts.training.config import TrainConfig
-    from emts.training.presets import merge
+    from emts.training.presets import DEMO_CONFIG, merge, read_config_file, with_presets
 
     p = Path(path) if path else repo_demo_yaml()
-    data = read_yaml(p) if p.is_file() else DEMO_CONFIG
-    return from_dict(TrainConfig, merge(data, overrides))
+    data = read_config_file(p) if p.is_file() else DEMO_CONFIG
+    return from_dict(TrainConfig, merge(with_presets(data), overrides))
 
 
 def run_demo(out_dir: str | Path = "runs/demo", config_path: str | Path | None = None, final_episodes: int = FINAL_EPISODES,

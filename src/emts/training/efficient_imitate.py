@@ -72,24 +72,8 @@ class EfficientImitateAdapter(ContinuousActionAdapter):
         actions, logits, valid = self._children(net, out.policy, out.bc_policy, k, gen)
         return RootChildren(actions, logits, valid)
 
-    def expand(self, net, policy, k, gen):
-        return self._children(net, policy, bc_of(net, policy), k, gen)
-
-
-def bc_of(net: MuZeroNet, policy: Tensor) -> Tensor | None:
-    """The bc-head parameters next to ``policy``.
-
-    ``MuZeroNet`` returns ``policy`` and ``bc_policy`` as column slices of one bounded tensor
-    ``[B, 2P]``, and the shared search hands ``expand`` only the policy slice: its neighbour
-    columns are the bc head (None when that layout is not there; the policy head is used then).
-    """
-    b, p = policy.shape
-    if policy.dim() != 2 or policy.stride() != (2 * p, 1):
-        return None
-    off = policy.storage_offset()
-    if (off + b * 2 * p) * policy.element_size() > policy.untyped_storage().nbytes():
-        return None
-    return policy.as_strided((b, p), (2 * p, 1), off + p)
+    def expand(self, net, out, k, gen):
+        return self._children(net, out.policy, out.bc_policy, k, gen)
 
 
 # -- demonstrations ------------------------------------------------------------------------------
@@ -174,12 +158,6 @@ def dataset_demos(dirs: tuple[str, ...], scenario: str) -> Demos:
     return Demos.from_episodes(episodes)
 
 
-def load_demos(cfg) -> Demos:
-    if cfg.is_toy:
-        return toy_demos(cfg.toy, cfg.imitation.toy_episodes)
-    return dataset_demos(tuple(cfg.imitation.data), cfg.scenario)
-
-
 # -- batches ---------------------------------------------------------------------------------------
 @torch.no_grad()
 def _net_rewards_values(net: MuZeroNet, obs: np.ndarray, actions: np.ndarray, chunk: int = 512
@@ -208,15 +186,15 @@ def _needed(pos: np.ndarray, end: np.ndarray, unroll: int, n: int, bootstrap: bo
 class Imitation:
     """Expert data, batch mixing and the extra loss terms of one EfficientImitate run."""
 
-    def __init__(self, cfg, net: MuZeroNet, adapter, demos: Demos | None = None):
+    def __init__(self, cfg, net: MuZeroNet, adapter, demos: Demos):
         self.cfg = cfg
         self.net = net
         self.adapter = adapter
-        self.demos = demos if demos is not None else load_demos(cfg)
+        self.demos = demos
         self.k = adapter.num_children(cfg.search.num_samples)
         self.n_agent = 0  # rows [0, n_agent) of the last batch are agent data, the rest expert data
 
-    # the trainer's sample_batch hook
+    # the Extension protocol (emts.training.algorithms): batches and loss terms
     def sample_batch(self, replay, batch_size: int, rng: np.random.Generator) -> UnrollBatch:
         t = self.cfg.targets
         n_exp = int(round(self.cfg.imitation.expert_fraction * batch_size))
@@ -258,7 +236,6 @@ class Imitation:
             children=np.zeros((b, j_ + 1, self.k, a), np.float32), policy=np.zeros((b, j_ + 1, self.k), np.float32),
             policy_mask=np.zeros((b, j_ + 1), np.float32), expert_latents=None, positions=-1 - pos)
 
-    # the learner's extra terms
     def loss_terms(self):
         return [self.discriminator_and_bc_loss]
 

@@ -88,11 +88,8 @@ class Trajectory(NamedTuple):
 
 
 # per-decision bookkeeping next to the data fields
-# ``value_estimate``: the value the n-step targets bootstrap from; the stored root search value on
-# add, replaced by ``refresh_values`` (not saved: a restored buffer starts from the search values)
 _INDEX_FIELDS = {"traj_end": np.dtype(np.int64), "traj_terminal": np.dtype(np.bool_),
-                 "traj_bootstrap": np.dtype(np.float32), "live": np.dtype(np.bool_),
-                 "value_estimate": np.dtype(np.float32)}
+                 "traj_bootstrap": np.dtype(np.float32), "live": np.dtype(np.bool_)}
 
 
 class ReplayBuffer:
@@ -158,24 +155,12 @@ class ReplayBuffer:
         self.data["traj_terminal"][start:start + n] = bool(traj.terminal)
         self.data["traj_bootstrap"][start:start + n] = 0.0 if traj.terminal else float(traj.bootstrap_value)
         self.data["live"][start:start + n] = True
-        self.data["value_estimate"][start:start + n] = traj.data["root_value"]
         tid = self.next_id if traj_id is None else int(traj_id)
         self._trajs.append((tid, start, n))
         self.next_id = tid + 1
         self._write = start + n
         self.num_decisions += n
         self.added_decisions += n
-
-    def refresh_values(self, value_fn, chunk: int = 256) -> int:
-        """Set ``value_estimate`` of every live decision to ``value_fn(obs [n, ...], speed [n] | None,
-        progress [n, 2] | None) -> [n]`` (the current network's value); returns the number refreshed."""
-        live = np.flatnonzero(self.data["live"])
-        speed, progress = self.data.get("speed"), self.data.get("progress")
-        for i in range(0, len(live), chunk):
-            idx = live[i:i + chunk]
-            self.data["value_estimate"][idx] = value_fn(self.data["obs"][idx], None if speed is None else speed[idx],
-                                                        None if progress is None else progress[idx])
-        return len(live)
 
     def _evict_tail(self) -> None:
         self._evict_overlapping(self._write, self.capacity)

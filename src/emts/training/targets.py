@@ -4,8 +4,7 @@ Conventions (one index = one decision of a trajectory of length L, discount gamm
 
 * reward target of unroll step j: the summed skill reward ``u_{t+j}`` of decision ``t+j``;
 * value target at position p: ``sum_{i<n} gamma^i u_{p+i} + gamma^n v_{p+n}``, where ``v`` is the
-  stored root search value (``bootstrap="search"``) or the network's value refreshed over the
-  replay (``bootstrap="network"``, :meth:`ReplayBuffer.refresh_values`); when ``p + n`` reaches the trajectory end ``L`` the tail is
+  stored root search value; when ``p + n`` reaches the trajectory end ``L`` the tail is
   ``gamma^(L-p) * v_after`` with ``v_after = 0`` for a terminal end and the stored bootstrap
   value otherwise (a cut episode);
 * past the end of a terminal trajectory the state is absorbing: reward 0, value 0 (trained),
@@ -107,10 +106,8 @@ def policy_targets(visits: np.ndarray, valid: np.ndarray, log_p_me: np.ndarray |
 
 
 def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount: float, td_steps: int,
-                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp",
-                      bootstrap: str = "search") -> UnrollBatch:
-    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B];
-    ``bootstrap="network"`` bootstraps from the replay's refreshed ``value_estimate``."""
+                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp") -> UnrollBatch:
+    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B]."""
     d = buf.data
     pos = np.asarray(pos, np.int64)
     end = d["traj_end"][pos]  # [B]
@@ -124,8 +121,7 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
 
     values, value_mask = _value_targets(buf, at, np.broadcast_to(end[:, None], at.shape),
                                         np.broadcast_to(terminal[:, None], at.shape),
-                                        np.broadcast_to(boot[:, None], at.shape), discount, td_steps,
-                                        "value_estimate" if bootstrap == "network" else "root_value")
+                                        np.broadcast_to(boot[:, None], at.shape), discount, td_steps)
     step = clipped[:, :unroll]
     step_inside = inside[:, :unroll]
     rewards = np.where(step_inside, d["reward"][step], 0.0).astype(np.float32)

@@ -30,6 +30,7 @@ from emts.config import from_dict, to_dict
 from emts.errors import UserError
 from emts.training import build
 from emts.training.actor import ActParams, Actor, search_settings
+from emts.training.algorithms import algorithm_of
 from emts.training.checkpoint import (
     checkpoints_dir,
     kept_checkpoint_states,
@@ -38,11 +39,12 @@ from emts.training.checkpoint import (
     read_training_checkpoint,
     save_training_checkpoint,
 )
-from emts.training.config import TrainConfig
+from emts.training.config import TrainConfig, without_retired_options
 from emts.training.evaluator import evaluate_greedy
 from emts.training.learner import Learner, TrainingDiverged
 from emts.training.metrics import EVAL_EPISODE_FIELDS, EVAL_FIELDS, CsvLog, TensorBoard, plot_learning_curve
 from emts.training.replay import ReplayBuffer, ReplayStore
+from emts.training.scenarios import scenario_of
 from emts.training.selfplay import Collector, EpisodeStats
 from emts.training.targets import make_unroll_batch
 
@@ -92,13 +94,11 @@ class Trainer:
         self.adapter = self.parts.adapter
         self.settings = search_settings(cfg, self.adapter)
         self.net = build.new_network(cfg, self.parts, cfg.seed)
-        self.imitation = None
-        if cfg.algo == "efficient-imitate":  # expert demonstrations, batch mixing, discriminator + bc losses
-            from emts.training.efficient_imitate import Imitation
-
-            self.imitation = Imitation(cfg, self.net, self.adapter)
-        self.learner = Learner(self.net, self.adapter, cfg.learner, cfg.experts.aux_loss_weight if cfg.algo == "emts" else 0.0,
-                               extra_terms=self.imitation.loss_terms() if self.imitation is not None else (),
+        algo = algorithm_of(cfg)
+        # the algorithm's extra loss terms and batches (EfficientImitate: demonstrations, discriminator, bc)
+        self.extension = algo.extension(cfg, scenario_of(cfg), self.net, self.adapter) if algo.extension else None
+        self.learner = Learner(self.net, self.adapter, cfg.learner, cfg.experts.aux_loss_weight if algo.uses_skills else 0.0,
+                               extra_terms=self.extension.loss_terms() if self.extension is not None else (),
                                seed=cfg.seed)
         self.actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 1)
         self.eval_actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 2)
@@ -117,7 +117,6 @@ class Trainer:
         self.eval_episode_log = CsvLog(self.run_dir / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
         self.recent: deque[EpisodeStats] = deque(maxlen=50)
         self.last_losses: dict[str, float] = {}
-        self._refreshed_at: int | None = None  # decisions counter at the last replay value refresh (None: never)
         self.pool = None
         self.eval_pool = None
         self.collector = None
@@ -130,10 +129,9 @@ class Trainer:
     @classmethod
     def create(cls, cfg: TrainConfig, run_dir: str | Path) -> "Trainer":
         run_dir = Path(run_dir)
-        if cfg.algo == "efficient-imitate" and not cfg.is_toy:
-            from emts.training.efficient_imitate import demo_roots
-
-            demo_roots(tuple(cfg.imitation.data), cfg.scenario)  # missing demonstrations: fail before writing
+        check = algorithm_of(cfg).check
+        if check is not None:
+            check(cfg)  # e.g. missing demonstrations: fail before writing
         if latest_checkpoint(run_dir) is not None:
             raise UserError(f"{run_dir} already holds a training run; continue it with `emts train --resume {run_dir}` "
                             "or choose another --out")
@@ -156,13 +154,13 @@ class Trainer:
             cfg_file = run_dir / "config.json"
             if not cfg_file.is_file():
                 raise UserError(f"cannot resume: {run_dir} holds no training run (no config.json, no checkpoint)")
-            cfg = _with_changes(from_dict(TrainConfig, json.loads(cfg_file.read_text())), env_steps, log)
+            cfg = _with_changes(from_dict(TrainConfig, without_retired_options(json.loads(cfg_file.read_text()))), env_steps, log)
             sys.stderr.write(f"emts: note: {run_dir} has no checkpoint yet; starting it again from scratch\n")
             for stale in ("train.csv", "eval.csv", "eval_episodes.csv"):
                 (run_dir / stale).unlink(missing_ok=True)
             return cls(cfg, run_dir)
         state, _, _ = read_training_checkpoint(ckpt)
-        cfg = _with_changes(from_dict(TrainConfig, state["config"]), env_steps, log)
+        cfg = _with_changes(from_dict(TrainConfig, without_retired_options(state["config"])), env_steps, log)
         # a checkpoint directory newer than the one named by latest.json is an interrupted write
         for d in checkpoints_dir(run_dir).glob("ckpt_*"):
             if d.is_dir() and d.name > ckpt.name:
@@ -221,31 +219,20 @@ class Trainer:
         self.counters.update_debt += lc.replay_ratio * new_decisions / lc.batch_size
         n = min(int(self.counters.update_debt), lc.max_updates_per_round)
         self.counters.update_debt = min(self.counters.update_debt - n, 4.0 * lc.max_updates_per_round)
-        t = self.cfg.targets
-        if n and t.bootstrap == "network" and (self._refreshed_at is None
-                                               or self.counters.decisions - self._refreshed_at >= t.refresh_every_decisions):
-            self.refresh_replay_values()
         for _ in range(n):
             self.last_losses = self.learner.update(self.sample_batch(lc.batch_size))
             self.counters.learner_steps += 1
             self.counters.samples_trained += lc.batch_size
 
-    def refresh_replay_values(self) -> int:
-        """Recompute the value every stored decision bootstraps from with the current network
-        (the actor shares the learner's network)."""
-        n = self.replay.refresh_values(self.actor.value_of)
-        self._refreshed_at = self.counters.decisions
-        return n
-
     def sample_batch(self, batch_size: int):
-        """One training batch of unrolls from the agent's replay. Hook: EfficientImitate replaces
-        this to mix in expert demonstrations (half of each batch)."""
-        if self.imitation is not None:
-            return self.imitation.sample_batch(self.replay, batch_size, self.sample_rng)
+        """One training batch of unrolls from the agent's replay, or the algorithm's own batches
+        (EfficientImitate mixes in expert demonstrations)."""
+        if self.extension is not None:
+            return self.extension.sample_batch(self.replay, batch_size, self.sample_rng)
         t = self.cfg.targets
         pos = self.replay.sample_positions(batch_size, self.sample_rng)
         return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
-                                 t.posterior_lambda, t.posterior_visits, t.bootstrap)
+                                 t.posterior_lambda, t.posterior_visits)
 
     def _wall(self) -> float:
         return self._wall0 + time.perf_counter() - self._t0
