@@ -398,8 +398,8 @@ def render(req: RenderRequest, progress: bool = True) -> dict[str, Any]:
     if req.max_decisions is not None and req.max_decisions < 1:
         raise UserError("--max-decisions must be at least 1")
     out = Path(req.out)
+    policy = Policy(req.policy)  # a bad spec or folder fails here, before MetaDrive starts
     check_writable(out)
-    policy = Policy(req.policy)  # a bad spec fails here, before MetaDrive starts
     horizon = 10
     if policy.driver is not None:
         horizon = int(policy.shipped().decoder.horizon)
