@@ -299,18 +299,6 @@ class DemoDataset:
         return len(self.episodes)
 
 
-def load_demonstrations(root: str | Path):
-    """The expert dataset at ``root``: this npz layout (:class:`DemoDataset`) or a Minari copy
-    (:class:`emts.experts.minari_io.MinariDemos`, same interface); what every reader opens."""
-    root = Path(root)
-    if not (root / MANIFEST).is_file():
-        from emts.experts.minari_io import MinariDemos, find_minari
-
-        if find_minari(root) is not None:
-            return MinariDemos.open(root)
-    return DemoDataset.open(root)
-
-
 # -- collection -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CollectRequest:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -249,3 +250,61 @@ def resolve_decoder(path: str | None = None):
         raise UserError("the skill decoder (emts.skills) is not available in this build") from None
     dec = load_skill_model(path).decoder if path else load_default_decoder()
     return freeze_decoder(dec)
+
+
+# -- windows of demonstrations and their best-fit latents ---------------------------------------
+@dataclass
+class Windows:
+    obs: torch.Tensor  # uint8 [M, 5, 84, 84]
+    speed: torch.Tensor  # float32 [M]
+    actions: torch.Tensor  # float32 [M, T, 2]
+    scenario: np.ndarray  # str [M]
+    seed: np.ndarray  # int [M]
+    t: np.ndarray  # int [M]
+
+    def __len__(self) -> int:
+        return int(self.speed.shape[0])
+
+    def subset(self, idx) -> "Windows":
+        idx = np.asarray(idx)
+        ti = torch.as_tensor(idx, dtype=torch.long)
+        return Windows(self.obs[ti], self.speed[ti], self.actions[ti], self.scenario[idx], self.seed[idx], self.t[idx])
+
+
+def _batched(n: int, bs: int):
+    for i in range(0, n, bs):
+        yield slice(i, min(i + bs, n))
+
+
+
+def oracle_latents(decoder, w: Windows, starts: int = 4, steps: int = 150, init: torch.Tensor | None = None,
+                   seed: int = 0, bs: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Best latent per window by gradient descent through the frozen decoder: ``(z* [M, d], mse [M])``."""
+    g = torch.Generator().manual_seed(seed)
+    d = decoder.latent_dim
+    zs, ms = [], []
+    for s in _batched(len(w), bs):
+        n = s.stop - s.start
+        inits = [torch.zeros(n, d)] + [torch.randn(n, d, generator=g) * 0.8 for _ in range(starts - 1)]
+        if init is not None:
+            inits[-1] = _atanh(init[s].clone())
+        u = torch.stack(inits, 0).clone().requires_grad_(True)  # [S, n, d]
+        v0 = w.speed[s].expand(len(inits), n)
+        target = w.actions[s].expand(len(inits), *w.actions[s].shape)
+        opt = torch.optim.Adam([u], lr=0.1)
+        for k in range(steps):
+            if k == steps * 2 // 3:
+                for gr in opt.param_groups:
+                    gr["lr"] = 0.02
+            opt.zero_grad()
+            z = torch.tanh(u)
+            loss = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
+            loss.sum().backward()
+            opt.step()
+        with torch.no_grad():
+            z = torch.tanh(u)
+            mse = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
+            best = mse.argmin(0)
+            zs.append(z[best, torch.arange(n)])
+            ms.append(mse[best, torch.arange(n)])
+    return (torch.cat(zs), torch.cat(ms)) if zs else (torch.zeros((0, d)), torch.zeros(0))

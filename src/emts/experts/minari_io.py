@@ -90,7 +90,7 @@ def best_fit_latents(episodes: list[dict[str, Any]], decoder, starts: int = 4, s
     ``actions[i:i+T]`` (NaN without a full window). One batched fit over all episodes' windows."""
     import torch
 
-    from emts.experts.train import Windows, oracle_latents
+    from emts.experts.encoder import Windows, oracle_latents
 
     T, d = int(decoder.horizon), int(decoder.latent_dim)
     outs = [np.full((int(ep["length"]) + 1, d), np.nan, np.float32) for ep in episodes]
@@ -150,7 +150,7 @@ def export_minari(src: str | Path, out: str | Path, dataset_name: str | None = N
     from tqdm import tqdm
 
     from emts.experts.dataset import DemoDataset
-    from emts.experts.train import decoder_sha, resolve_decoder
+    from emts.experts.encoder import decoder_sha, resolve_decoder
 
     minari = _import_minari()
     ds = DemoDataset.open(src)

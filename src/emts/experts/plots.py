@@ -46,7 +46,7 @@ def bev_rgb(obs: np.ndarray) -> np.ndarray:
 
 def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, stride: int = 5, val_share: float = 0.2):
     """Validation-split windows of each dataset: obs, speed, actions, label (dataset expert), episode key."""
-    from emts.experts.dataset import load_demonstrations
+    from emts.experts.demos import load_demonstrations
     from emts.experts.train import episode_windows, is_validation
 
     obs, speed, acts, expert, episode, steps = [], [], [], [], [], []

@@ -29,7 +29,14 @@ import torch
 
 from emts.config import param
 from emts.errors import UserError
-from emts.experts.encoder import decoder_sha, freeze_decoder, resolve_decoder  # noqa: F401 (also imported from here)
+from emts.experts.encoder import (  # noqa: F401 (also imported from here)
+    Windows,
+    _batched,
+    decoder_sha,
+    freeze_decoder,
+    oracle_latents,
+    resolve_decoder,
+)
 
 
 @dataclass(frozen=True)
@@ -57,24 +64,6 @@ def is_validation(scenario: str, seed: int, share: float) -> bool:
     return (zlib.crc32(f"{scenario}:{int(seed)}".encode()) & 0xFFFFFFFF) / 2 ** 32 < share
 
 
-@dataclass
-class Windows:
-    obs: torch.Tensor  # uint8 [M, 5, 84, 84]
-    speed: torch.Tensor  # float32 [M]
-    actions: torch.Tensor  # float32 [M, T, 2]
-    scenario: np.ndarray  # str [M]
-    seed: np.ndarray  # int [M]
-    t: np.ndarray  # int [M]
-
-    def __len__(self) -> int:
-        return int(self.speed.shape[0])
-
-    def subset(self, idx) -> "Windows":
-        idx = np.asarray(idx)
-        ti = torch.as_tensor(idx, dtype=torch.long)
-        return Windows(self.obs[ti], self.speed[ti], self.actions[ti], self.scenario[idx], self.seed[idx], self.t[idx])
-
-
 def episode_windows(ep: dict, T: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Windows of an episode; in a mixed-control episode only those the expert drove throughout."""
     L = int(ep["length"])
@@ -91,7 +80,7 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
     """Train and validation windows pooled over datasets of one expert."""
     from tqdm import tqdm
 
-    from emts.experts.dataset import load_demonstrations
+    from emts.experts.demos import load_demonstrations
 
     dsets = [load_demonstrations(d) for d in dirs]  # npz or Minari
     experts = sorted({d.expert for d in dsets})
@@ -134,11 +123,6 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
     return train, val, info
 
 
-def _batched(n: int, bs: int):
-    for i in range(0, n, bs):
-        yield slice(i, min(i + bs, n))
-
-
 @torch.no_grad()
 def predict(bank, w: Windows, bs: int = 512) -> torch.Tensor:
     """Latents ``[M, d]`` of a one-expert bank on windows."""
@@ -152,41 +136,6 @@ def action_mse(decoder, z: torch.Tensor, w: Windows, bs: int = 2048) -> torch.Te
     with torch.no_grad():
         out = [(decoder.actions(z[s], w.speed[s]) - w.actions[s]).pow(2).mean((-1, -2)) for s in _batched(len(w), bs)]
     return torch.cat(out) if out else torch.zeros(0)
-
-
-def oracle_latents(decoder, w: Windows, starts: int = 4, steps: int = 150, init: torch.Tensor | None = None,
-                   seed: int = 0, bs: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
-    """Best latent per window by gradient descent through the frozen decoder: ``(z* [M, d], mse [M])``."""
-    from emts.experts.encoder import _atanh
-
-    g = torch.Generator().manual_seed(seed)
-    d = decoder.latent_dim
-    zs, ms = [], []
-    for s in _batched(len(w), bs):
-        n = s.stop - s.start
-        inits = [torch.zeros(n, d)] + [torch.randn(n, d, generator=g) * 0.8 for _ in range(starts - 1)]
-        if init is not None:
-            inits[-1] = _atanh(init[s].clone())
-        u = torch.stack(inits, 0).clone().requires_grad_(True)  # [S, n, d]
-        v0 = w.speed[s].expand(len(inits), n)
-        target = w.actions[s].expand(len(inits), *w.actions[s].shape)
-        opt = torch.optim.Adam([u], lr=0.1)
-        for k in range(steps):
-            if k == steps * 2 // 3:
-                for gr in opt.param_groups:
-                    gr["lr"] = 0.02
-            opt.zero_grad()
-            z = torch.tanh(u)
-            loss = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
-            loss.sum().backward()
-            opt.step()
-        with torch.no_grad():
-            z = torch.tanh(u)
-            mse = (decoder.actions(z.reshape(-1, d), v0.reshape(-1)).reshape(target.shape) - target).pow(2).mean((-1, -2))
-            best = mse.argmin(0)
-            zs.append(z[best, torch.arange(n)])
-            ms.append(mse[best, torch.arange(n)])
-    return (torch.cat(zs), torch.cat(ms)) if zs else (torch.zeros((0, d)), torch.zeros(0))
 
 
 def evaluate_encoder(bank, decoder, train: Windows | None, val: Windows, cfg: EncoderTrainConfig,

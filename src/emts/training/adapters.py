@@ -34,31 +34,11 @@ from torch import Tensor
 
 from emts.networks.distributions import safe_atanh, tanh_log_det
 from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
+from emts.search import emts_root, fused_expert_log_density, sampled_muzero_prior
+from emts.search.emts_root import RootParams, reserve_prior_mass, root_prior  # noqa: F401 (the adapters' API)
 from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
-from emts.search import (
-    emts_root_prior,
-    emts_root_sampling_log_density,
-    emts_root_sampling_mixture,
-    fused_expert_log_density,
-    sampled_muzero_prior,
-)
 
 DISCRETE_LEVELS = np.linspace(-1.0, 1.0, 7)
-
-
-class RootParams(NamedTuple):
-    """Schedule values and options of the EMTS root at the current training step."""
-
-    alpha: float = 0.0  # root sampling mixture weight of the experts
-    gamma: float = 0.0  # prior boost weight of max_n pi_n
-    prior_correction: str = "none"  # "none" (paper eq. 4) | "sampled_muzero"
-    normalize_terms: bool = False
-    expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
-    density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
-    primitive_children: int = 0  # the last M root children are straight speed-profile primitives (primitives.py)
-    primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
-    primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
-    primitive_stop_speed: float = 0.0  # m/s: below it the braking primitives (throttle < 0) are invalid children
 
 
 class RootChildren(NamedTuple):
@@ -157,48 +137,19 @@ class LatentSkillAdapter(_ContinuousAdapter):
         return dataclasses.replace(base, action_kind="continuous", action_dim=self.action_width, squash=True)
 
     def root_children(self, net, out, obs, speeds, k, gen, rng, params):
-        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``; prior from ``P_adj`` (see ``root_prior``).
-
-        ``params.primitive_children = M``: the last M children are straight speed profiles at
-        the current speed (hard brake, hold, brake, accelerate; :mod:`emts.training.primitives`),
-        skills the experts and f in practice never propose.
-        ``params.density_space="pre_squash"``: every density (f, pi_n, hence P_adj, beta and
-        p_ME) is taken of ``u = atanh(z)``, i.e. the box density times ``prod_d (1 - z_d^2)``.
-        Why: a tanh-squashed density on the box peaks at the box edges once its pre-squash
-        spread exceeds 1/sqrt(2) (the shipped encoders' spreads are 0.4-1.0), so the box
-        density favours extreme skills over the expert's intention; the pre-squash density
-        peaks at it. Ratios such as ``P_adj / beta`` are the same in both spaces.
-        """
+        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``, optionally M primitives in the
+        last slots, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
+        here the network and the experts draw the samples and give the densities)."""
         latents = self.experts.latents(obs, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
-        z, source = emts_root_sampling_mixture(net_z.numpy(), exp_z.numpy(), params.alpha, rng)
-        z = np.ascontiguousarray(z, dtype=np.float32)
-        valid = None
-        if params.primitive_children:
-            table = self.primitives(params.primitive_throttles)
-            m = min(int(params.primitive_children), table.num_primitives, k)
-            if m > 0:
-                z[:, k - m:] = table.latents(speeds.numpy())[:, :m]
-                source = source.copy()
-                source[:, k - m:] = -2
-                if params.primitive_stop_speed > 0.0:
-                    # a stopped car's braking primitives are copies of "hold": keep one copy
-                    braking = np.asarray(params.primitive_throttles[:m], dtype=np.float64) < 0.0  # [m]
-                    stopped = speeds.numpy().astype(np.float64) < params.primitive_stop_speed  # [B]
-                    valid = np.ones(z.shape[:2], dtype=bool)
-                    valid[:, k - m:] = ~(stopped[:, None] & braking[None, :])
+        prims = self.primitives(params.primitive_throttles).latents(speeds.numpy()) if params.primitive_children else None
+        z, source, valid = emts_root.root_children(net_z.numpy(), exp_z.numpy(), params, rng, prims, speeds.numpy())
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
-        if params.density_space == "pre_squash":
-            # log p_u(atanh z) = log p_z(z) + sum_d log(1 - z_d^2)
-            log_jac = tanh_log_det(safe_atanh(zt.double())).numpy()  # [B, K]
-            log_f = log_f + log_jac
-            log_e = log_e + log_jac[:, None, :]
-        logits = root_prior(log_f, log_e, params)
-        if params.primitive_children and params.primitive_prior_share > 0.0:
-            logits = reserve_prior_mass(logits, source == -2, params.primitive_prior_share)
+        log_jac = tanh_log_det(safe_atanh(zt.double())).numpy() if params.density_space == "pre_squash" else None
+        logits, log_e = emts_root.root_prior_logits(log_f, log_e, source, params, log_jac)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, valid, log_p_me, latents.numpy().astype(np.float32), source)
@@ -218,49 +169,6 @@ class LatentSkillAdapter(_ContinuousAdapter):
         # acting needs the actions only: skip the decoder's state rollout when it offers that
         actions = self._actions(z, v0) if self._actions is not None else self.decoder.decode(z, v0)[0]
         return actions.numpy().astype(np.float64)
-
-
-def reserve_prior_mass(logits: np.ndarray, reserved: np.ndarray, share: float) -> np.ndarray:
-    """Prior logits [B, K] in which the ``reserved`` children [B, K] bool share ``share`` of the
-    mass equally and the others keep their relative prior, scaled to ``1 - share``.
-
-    Why: a primitive such as a hard brake sits where neither f nor any expert puts density, so
-    under ``P_adj`` its prior is ~0 and pUCT never visits it, however well the model values it.
-    """
-    if not 0.0 <= share < 1.0:
-        raise ValueError(f"the reserved prior share must lie in [0, 1), got {share}")
-    logits = np.asarray(logits, dtype=np.float64)
-    reserved = np.asarray(reserved, dtype=bool)
-    m = reserved.sum(axis=1, keepdims=True)  # [B, 1]
-    rest = np.where(reserved, -np.inf, logits)
-    top = rest.max(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):  # rows with nothing (or everything) reserved are kept below
-        log_norm = top + np.log(np.exp(rest - top).sum(axis=1, keepdims=True))
-        out = np.where(reserved, np.log(share / np.maximum(m, 1)), np.log1p(-share) + logits - log_norm)
-    keep = (m == 0) | (m == logits.shape[1])
-    return np.where(keep, logits, out)
-
-
-def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -> np.ndarray:
-    """EMTS root prior logits [B, K] over K children drawn from the root sampling mixture beta.
-
-    ``log P_adj = log(gamma max_n pi_n + (1 - gamma) f)`` (paper eq. 4). With
-    ``prior_correction="sampled_muzero"`` the prior is Sampled MuZero's
-    ``(beta_hat / beta) P_adj`` with ``beta = alpha mean_n pi_n + (1 - alpha) f`` (the density
-    the children were drawn from) and ``beta_hat = 1/K`` per sample. Why: the K children are
-    already concentrated where beta is high, so using ``P_adj`` directly would count that
-    density twice (roughly ``beta * P_adj``); the correction makes the prior mass of a region
-    approximate ``P_adj`` itself. Special cases: ``alpha = gamma = 0`` gives the uniform prior
-    of Sampled MuZero; ``alpha = gamma`` with one expert gives uniform too (sampling already
-    follows P_adj). ``prior_correction="none"`` passes ``log P_adj`` as is.
-    """
-    log_adj = emts_root_prior(log_f, log_experts, params.gamma, normalize_terms=params.normalize_terms)
-    if params.prior_correction == "none":
-        return log_adj
-    log_beta = emts_root_sampling_log_density(log_f, log_experts, params.alpha)
-    k = log_f.shape[1]
-    logits, _ = sampled_muzero_prior(log_adj, log_beta, np.broadcast_to(np.arange(k), log_f.shape), duplicates="split")
-    return logits
 
 
 class ContinuousActionAdapter(_ContinuousAdapter):

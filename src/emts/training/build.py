@@ -87,12 +87,7 @@ def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
 
 
 def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:
-    e = cfg.experts
-    return RootParams(alpha=e.alpha.value(env_steps), gamma=e.gamma.value(env_steps), prior_correction=e.prior_correction,
-                      normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
-                      density_space=e.density_space,
-                      primitive_children=e.primitive_children, primitive_prior_share=e.primitive_prior_share,
-                      primitive_throttles=tuple(e.primitive_throttles), primitive_stop_speed=e.primitive_stop_speed)
+    return RootParams.from_config(cfg.experts, env_steps)
 
 
 def new_network(cfg: TrainConfig, parts: Parts, seed: int) -> MuZeroNet:

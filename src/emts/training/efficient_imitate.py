@@ -145,7 +145,7 @@ def demo_roots(dirs: tuple[str, ...], scenario: str) -> list[Path]:
 
 
 def dataset_demos(dirs: tuple[str, ...], scenario: str) -> Demos:
-    from emts.experts.dataset import load_demonstrations
+    from emts.experts.demos import load_demonstrations
 
     episodes = []
     for root in demo_roots(dirs, scenario):

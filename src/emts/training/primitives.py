@@ -4,7 +4,7 @@ Why: in the shipped skill space the straight braking skills occupy a sliver at t
 latent box (at 7 m/s, 0.08 % of the box decodes to a mean throttle below -0.3 with less than
 0.05 of steer, all at ``z_0 > 0.96``), and braking is 2-4 % of the experts' demonstration
 windows. So neither the experts' proposals nor the network's f ever offer the search a way to
-brake, and the model never sees what braking leads to (docs/training.md, session 4).
+brake, and the model never sees what braking leads to.
 
 :class:`PrimitiveLatents` decodes a fixed random set of latents at every initial speed on a
 grid and keeps, per speed and per target mean throttle, the latent whose skill comes closest
@@ -19,9 +19,7 @@ import numpy as np
 
 from emts.networks.distributions import ATANH_CLIP
 
-# target mean throttle of each primitive, in the order children are filled: hard brake, hold,
-# brake, accelerate
-TARGET_THROTTLES = (-0.8, 0.0, -0.4, 0.5)
+from emts.search.emts_root import TARGET_THROTTLES  # noqa: F401 (hard brake, hold, brake, accelerate)
 STEER_WEIGHT = 5.0  # cost per unit of max |steer| against per unit of throttle error
 
 
