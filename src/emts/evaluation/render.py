@@ -183,16 +183,16 @@ class FrameDrawer:
         ax.set_ylim(ego.y - self.view_m * AXES_H, ego.y + self.view_m * AXES_H)
         self.caption.set_text(frame.caption)
         if self.legend is None and (names or frame.chosen is not None):
-            self.legend = self._legend(names, bool(frame.candidates))
+            self.legend = self._legend(names, frame.chosen is not None, bool(frame.candidates))
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
-    def _legend(self, names: list[str], search: bool):
+    def _legend(self, names: list[str], chosen: bool, search: bool):
         from matplotlib import colormaps
         from matplotlib.lines import Line2D
 
-        handles = [Line2D([], [], color="black", lw=2.2, label="chosen skill"),
-                   Line2D([], [], color="#bbbbbb", lw=1.4, ls=":", label="driven")]
+        handles = [Line2D([], [], color="black", lw=2.2, label="chosen skill")] if chosen else []
+        handles.append(Line2D([], [], color="#bbbbbb", lw=1.4, ls=":", label="driven"))
         if search:
             handles.append(Line2D([], [], color=colormaps[CANDIDATE_CMAP](0.8), lw=3, label="candidates (visit share)"))
         handles += [Line2D([], [], color=EXPERT_COLOURS[i % len(EXPERT_COLOURS)], lw=2.0, ls=(0, (3, 1.5)), label=n)
