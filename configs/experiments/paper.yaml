@@ -1,0 +1,57 @@
+# The paper's experiment (Fig. 4): EMTS and the four baselines on the three scenarios of the
+# paper protocol, seed 0 for every algorithm and seeds 0-2 for EMTS, 150 k env steps per cell.
+#   nice -n 10 emts experiment run configs/experiments/paper.yaml --max-hours 6   # again until done
+#   emts experiment status configs/experiments/paper.yaml
+#   emts figures results/paper --out docs/figures/paper
+# Guide, schema and cell sizing: docs/experiments.md. Cells train one at a time, each in its own
+# `emts train` process; results/paper/ (curves, configs, run info) is committed, runs/paper/ is not.
+name: paper
+env_steps: 150000
+scenarios: [intersection, highway, roundabout]
+seeds: [0]
+
+# Learner compute per env step, the same for all (per decision it differs: EMTS decides once per
+# 10-step skill, the baselines every step): 0.025 updates of 64 unrolls per env step, i.e. replay
+# ratio 16 for EMTS and 1.6 for the baselines; learning starts after 2,560 env steps.
+updates_per_env_step: 0.025
+learning_starts_env_steps: 2560
+
+held_equal:
+  env:
+    protocol: paper          # the authors' scenarios (docs/scenarios.md); evaluation on the paper maps
+  search:
+    num_samples: 20          # K (paper)
+    num_simulations: 100     # (paper)
+  network:                   # the same representation, dynamics and prediction sizes for all
+    hidden_channels: 64
+    downsample_steps: 4
+    num_res_blocks: 1
+    state_dim: 256
+    hidden_dim: 256
+    num_dynamics_blocks: 1
+  learner:
+    batch_size: 64
+    lr: 0.0003
+  replay:
+    capacity_decisions: 100000
+  temperature: {kind: exponential, start: 1.0, end: 0.25, half_life_steps: 50000}
+  eval:
+    every_env_steps: 10000
+    episodes: 24             # greedy, no root noise, the same seeds at every evaluation
+    workers: 2
+  selfplay: {workers: 4, groups: 2}
+  checkpoint: {every_env_steps: 10000, every_minutes: 10.0, keep: 3}
+  log: {tensorboard: false, every_decisions: 500}
+
+algorithms:
+  emts:
+    env_steps_per_decision: 10   # one 1 s skill of 10 env steps per decision
+    seeds: [0, 1, 2]
+    settings:
+      experts:                   # the expert schedules decay over the cell's budget
+        alpha: {start: 0.5, end: 0.1, decay_steps: 150000}
+        gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
+  muzero: {}                     # 49 discrete actions, full expansion
+  smz-discrete: {}               # K of the 49 actions sampled
+  smz-continuous: {}             # K continuous actions sampled
+  efficient-imitate: {}          # needs demonstrations: emts experts collect (docs/experiments.md)

@@ -1,0 +1,259 @@
+"""The experiment grid: its file's checks, the runner (SIGKILL in a cell, resume, skip, time limit),
+the status derived from committed results, the export, the figure and the shipped agent."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from emts.cli import main
+
+EMTS = [sys.executable, "-m", "emts.cli"]
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "configs" / "experiments" / "paper.yaml"
+
+TOY_GRID = """\
+name: toy2
+env_steps: {budget}
+scenarios: [toy]
+seeds: [0, 1]
+updates_per_env_step: 0.05
+learning_starts_env_steps: 640
+held_equal:
+  eval: {{every_env_steps: 1000, episodes: 8, workers: 8}}
+  checkpoint: {{every_env_steps: 500}}
+  log: {{progress: false}}
+algorithms:
+  emts: {{env_steps_per_decision: 10}}
+"""
+
+
+def write_grid(tmp_path: Path, text: str, name: str = "grid.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def status(cwd: Path, grid: Path, capsys) -> dict:
+    """``emts experiment status --json`` of a grid run in ``cwd`` (in process: results/ and runs/ named)."""
+    capsys.readouterr()
+    assert main(["experiment", "status", str(grid), "--json", "--results", str(cwd / "results" / "toy2"),
+                 "--runs", str(cwd / "runs" / "toy2")]) == 0
+    return {f"{c['scenario']}/{c['algo']}/seed{c['seed']}": c for c in json.loads(capsys.readouterr().out)["cells"]}
+
+
+def checkpoint_steps(run_dir: Path) -> int:
+    try:
+        name = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["name"]
+        return json.loads((run_dir / "checkpoints" / name / "state.json").read_text())["counters"]["env_steps"]
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
+def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_draws_its_figure(tmp_path, capsys):
+    """Two toy cells: the runner is SIGKILLed (with its trainer) in the middle of the second cell; the
+    next run skips the first, resumes the second from its checkpoint; status reads done from the
+    committed results even after runs/ is gone; the figure and the shipped agent come from them."""
+    budget = 3000
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=budget))
+    run1 = tmp_path / "runs" / "toy2" / "toy" / "emts" / "seed1"
+    log = open(tmp_path / "first.log", "w")
+    proc = subprocess.Popen([*EMTS, "experiment", "run", str(grid)], cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    t0, killed_at = time.time(), -1
+    while time.time() - t0 < 240 and proc.poll() is None:
+        s = checkpoint_steps(run1)
+        if 1000 <= s < budget:
+            os.killpg(proc.pid, signal.SIGKILL)  # the runner and its trainer, as a machine going down would
+            killed_at = s
+            break
+        time.sleep(0.05)
+    proc.wait(timeout=30)
+    log.close()
+    assert killed_at > 0, (tmp_path / "first.log").read_text()
+    time.sleep(0.5)
+    cells = status(tmp_path, grid, capsys)
+    assert cells["toy/emts/seed0"]["state"] == "done" and cells["toy/emts/seed0"]["env_steps"] >= budget
+    assert cells["toy/emts/seed1"]["state"] == "partial"
+    assert cells["toy/emts/seed1"]["checkpoint_env_steps"] >= killed_at
+    assert cells["toy/emts/seed0"]["last_eval"]["env_steps"] >= budget
+    assert 0 <= cells["toy/emts/seed0"]["last_eval"]["success_rate"] <= 1
+
+    second = subprocess.run([*EMTS, "experiment", "run", str(grid)], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert "1 done, 1 to train" in second.stderr
+    assert f"toy/emts/seed1: resuming at {cells['toy/emts/seed1']['checkpoint_env_steps']}" in second.stderr
+    assert "toy/emts/seed0: training" not in second.stderr
+    cells = status(tmp_path, grid, capsys)
+    assert all(c["state"] == "done" for c in cells.values()), cells
+
+    res = tmp_path / "results" / "toy2" / "toy" / "emts" / "seed1"
+    assert sorted(p.name for p in res.iterdir()) == ["cell.json", "config.json", "eval.csv", "eval_episodes.csv",
+                                                      "run_info.json", "train.csv"]
+    steps = [int(line.split(",")[0]) for line in (res / "eval.csv").read_text().splitlines()[1:]]
+    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= budget  # one curve, no redone rows
+    info = json.loads((res / "run_info.json").read_text())
+    assert info["seed"] == 1 and info["session"] == 2 and info["resumed_from_env_steps"] >= killed_at
+    assert "git_commit" in info and "torch" in info["packages"]
+    cell = json.loads((res / "cell.json").read_text())
+    assert cell["done"] and cell["sessions"][-1]["stopped_by"] == "finished"
+    assert json.loads((res / "config.json").read_text())["learner"]["replay_ratio"] == pytest.approx(0.05 * 64 * 10)
+    assert not any(p.suffix in (".safetensors", ".npz") for p in (tmp_path / "results").rglob("*"))
+
+    # the committed results alone decide: runs/ may vanish
+    shutil.copytree(tmp_path / "runs", tmp_path / "runs_kept")
+    shutil.rmtree(tmp_path / "runs")
+    cells = status(tmp_path, grid, capsys)
+    assert all(c["state"] == "done" and c["checkpoint_env_steps"] == -1 for c in cells.values())
+    capsys.readouterr()
+    assert main(["experiment", "run", str(grid), "--results", str(tmp_path / "results" / "toy2"),
+                 "--runs", str(tmp_path / "runs" / "toy2")]) == 0
+    assert "2 done, 0 to train" in capsys.readouterr().err
+    shutil.move(tmp_path / "runs_kept", tmp_path / "runs")
+
+    fig = tmp_path / "fig"
+    assert main(["figures", str(tmp_path / "results" / "toy2"), "--out", str(fig)]) == 0
+    assert (fig / "comparison.png").stat().st_size > 10_000
+    rows = json.loads((fig / "comparison.json").read_text())
+    assert [(r["scenario"], r["algo"], r["runs"]) for r in rows] == [("toy", "emts", 2)]
+
+    # the best network of the scenario, weights only, with the config the agent loader needs
+    from emts.config import from_dict
+    from emts.networks.muzero import MuZeroNet
+    from emts.training.config import TrainConfig
+
+    agents = tmp_path / "agents"
+    assert main(["experiment", "ship", str(grid), "--runs", str(tmp_path / "runs" / "toy2"), "--out", str(agents),
+                 "--json"]) == 0
+    meta = json.loads((agents / "toy.json").read_text())
+    best = max((json.loads((tmp_path / "results" / "toy2" / "toy" / "emts" / f"seed{k}" / "cell.json").read_text())
+                ["best_eval"] for k in (0, 1)), key=lambda e: (e["success_rate"], e["completion_rate"], e["env_steps"]))
+    assert meta["evaluation"]["success_rate"] == pytest.approx(best["success_rate"])
+    assert meta["counters"]["env_steps"] == meta["evaluation"]["env_steps"]
+    cfg = from_dict(TrainConfig, meta["config"])
+    assert cfg.scenario == "toy" and cfg.algo == "emts"
+    MuZeroNet.load(agents / "toy.safetensors")
+    assert (agents / "toy.safetensors").stat().st_size < 5_000_000
+
+
+def test_time_limit_stops_the_running_cell_and_leaves_the_rest(tmp_path, capsys):
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=20000))
+    t0 = time.time()
+    out = subprocess.run([*EMTS, "experiment", "run", str(grid), "--max-hours", "0.002"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr
+    assert time.time() - t0 < 90
+    assert "time limit" in out.stderr
+    assert not (tmp_path / "runs" / "toy2" / "toy" / "emts" / "seed1").exists()
+    cells = status(tmp_path, grid, capsys)
+    assert cells["toy/emts/seed0"]["state"] in ("partial", "missing")
+    assert cells["toy/emts/seed1"]["state"] == "missing" and cells["toy/emts/seed1"]["env_steps"] == 0
+
+
+BAD = {
+    "unknown algorithm": ("algorithms: {alphazero: {}}", "unknown algorithm 'alphazero'"),
+    "unknown scenario": ("scenarios: [parking]", "unknown scenario 'parking'"),
+    "unknown grid key": ("budget: 3", "unknown key 'budget'"),
+    "unknown algorithm key": ("algorithms: {emts: {seed: [0]}}", "algorithm emts: unknown key 'seed'"),
+    "unknown training key": ("held_equal: {search: {simulations: 100}}", "search.simulations"),
+    "unknown training key of an algorithm": ("algorithms: {emts: {settings: {learner: {lr2: 1}}}}", "learner.lr2"),
+    "out-of-range training value": ("held_equal: {eval: {episodes: 0}}", "eval.episodes"),
+    "grid-owned key": ("held_equal: {learner: {replay_ratio: 3}}", "'learner.replay_ratio' is set by the grid"),
+    "held-equal key set again": ("held_equal: {search: {num_simulations: 50}}\n"
+                                 "algorithms: {emts: {settings: {search: {num_simulations: 10}}}}",
+                                 "sets 'search.num_simulations', which is held equal"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_grid_files_get_a_one_line_error_naming_the_culprit(tmp_path, capsys, case):
+    import yaml
+
+    change, expected = BAD[case]
+    data = {"name": "g", "env_steps": 1000, "scenarios": ["toy"], "algorithms": {"emts": {}}, **yaml.safe_load(change)}
+    grid = write_grid(tmp_path, yaml.safe_dump(data))
+    assert main(["experiment", "status", str(grid)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert expected in err, err
+
+
+def test_cells_pattern_and_held_equal_learner_compute(tmp_path, capsys):
+    from emts.experiments.grid import load_grid
+
+    grid = load_grid(write_grid(tmp_path, """\
+        env_steps: 1000
+        scenarios: [toy]
+        seeds: [0]
+        updates_per_env_step: 0.025
+        learning_starts_env_steps: 2560
+        algorithms:
+          emts: {env_steps_per_decision: 10, seeds: [0, 1, 2]}
+          muzero: {}
+        """), check_configs=False)
+    assert [c.id for c in grid.cells()] == ["toy/emts/seed0", "toy/muzero/seed0", "toy/emts/seed1", "toy/emts/seed2"]
+    assert [c.id for c in grid.select("*/emts/seed1,*/muzero/*")] == ["toy/muzero/seed0", "toy/emts/seed1"]
+    by_algo = {c.algo: c.train_dict()["learner"] for c in grid.cells()}
+    assert by_algo["emts"] == {"replay_ratio": pytest.approx(16.0), "min_replay_decisions": 256}
+    assert by_algo["muzero"] == {"replay_ratio": pytest.approx(1.6), "min_replay_decisions": 2560}
+    assert main(["experiment", "status", str(tmp_path / "grid.yaml"), "--cells", "highway/*"]) == 2
+    assert "--cells 'highway/*' matches no cell" in capsys.readouterr().err
+
+
+def test_paper_grid():
+    """configs/experiments/paper.yaml: three scenarios, five algorithms at seed 0, EMTS at seeds 0-2,
+    >= 150 k env steps, evaluation every 10 k on >= 24 episodes, K = 20 and 100 simulations held equal."""
+    from emts.experiments.grid import load_grid
+
+    grid = load_grid(PAPER, check_configs=False)
+    assert grid.name == "paper" and grid.env_steps >= 150_000
+    assert set(grid.scenarios) == {"intersection", "highway", "roundabout"}
+    seeds = {e.algo: e.seeds for e in grid.algorithms}
+    assert seeds == {"emts": (0, 1, 2), "muzero": (0,), "smz-discrete": (0,), "smz-continuous": (0,),
+                     "efficient-imitate": (0,)}
+    held = grid.held_equal
+    assert held["env"]["protocol"] == "paper"
+    assert held["eval"]["every_env_steps"] == 10_000 and held["eval"]["episodes"] >= 24
+    assert (held["search"]["num_samples"], held["search"]["num_simulations"]) == (20, 100)
+    assert len(grid.cells()) == 3 * 7
+    from emts.envs.config import EnvConfig
+
+    if "protocol" not in EnvConfig.__dataclass_fields__:
+        pytest.skip("env.protocol (the paper protocol) is not in this build yet")
+    load_grid(PAPER)  # every cell's TrainConfig builds
+
+
+def test_env_steps_per_decision_matches_the_algorithms():
+    """The grid's env_steps_per_decision (which converts held-equal updates per env step into each
+    algorithm's replay ratio) is what the trainer's action adapters do."""
+    from emts.experiments.grid import load_grid, train_config
+    from emts.training import build
+
+    grid = load_grid(PAPER, check_configs=False)
+    try:
+        load_grid(PAPER)
+    except Exception as exc:  # noqa: BLE001 - the paper protocol may not be in this build yet
+        pytest.skip(f"paper grid does not build here: {exc}")
+    from emts.errors import UserError
+
+    checked = []
+    for entry in grid.algorithms:
+        cell = next(c for c in grid.cells() if c.algo == entry.algo)
+        try:
+            parts = build.build_parts(train_config(cell))
+        except UserError as exc:  # efficient-imitate without collected demonstrations on this machine
+            assert "demonstrations" in str(exc), exc
+            continue
+        assert parts.adapter.decision_steps == entry.env_steps_per_decision, entry.algo
+        checked.append(entry.algo)
+    assert {"emts", "muzero"} <= set(checked)
