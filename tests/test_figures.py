@@ -40,3 +40,38 @@ def test_figures_bad_input(tmp_path, capsys):
     (d / "eval.csv").write_text("env_steps,success_rate,completion_rate\n10,abc,0.1\n")
     assert main(["figures", str(d), "--out", str(tmp_path / "o")]) != 0
     assert "non-numeric" in capsys.readouterr().err
+
+
+def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_reference_drivers(tmp_path, capsys):
+    """Seeds on one evaluation schedule are averaged evaluation by evaluation (a seed that stops a few
+    steps later does not become the curve's last point alone); a training run's scenario is its
+    config's ``scenario`` (its env.scenario keeps the default); reference drivers join the table."""
+    from emts.evaluation.figures import load_curve, series
+
+    for k, rows in enumerate([[(0, 0.0, 0.2), (1003, 0.5, 0.6), (2004, 0.5, 0.7)],
+                              [(0, 0.25, 0.4), (1010, 0.25, 0.5), (2012, 1.0, 0.9)]]):
+        d = _fake_run(tmp_path / "res", f"s{k}", "emts", "highway", rows)
+        (d / "run_info.json").write_text(json.dumps({"config": {"algo": "emts", "scenario": "roundabout",
+                                                                "env": {"scenario": "highway"}}}))
+    curves = [load_curve(tmp_path / "res" / f"s{k}") for k in (0, 1)]
+    assert {c.scenario for c in curves} == {"roundabout"}
+    x, mean, lo, hi = series(curves, "success_rate")
+    assert x.tolist() == pytest.approx([0, 1006.5, 2008]) and mean.tolist() == pytest.approx([0.125, 0.375, 0.75])
+    assert lo.tolist() == pytest.approx([0.0, 0.25, 0.5]) and hi.tolist() == pytest.approx([0.25, 0.5, 1.0])
+    ref = tmp_path / "expert" / "evaluation.json"
+    ref.parent.mkdir()
+    ref.write_text(json.dumps({"summary": {"scenario": "roundabout", "policy": "expert-aggressive", "episodes": 24,
+                                           "success_rate": 0.5, "completion_rate": 0.8}, "episodes": []}))
+    (tmp_path / "other.json").write_text(json.dumps([{"scenario": "intersection", "policy": "idm", "episodes": 4,
+                                                       "success_rate": 0.25, "completion_rate": 0.5}]))
+    out = tmp_path / "fig"
+    assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(ref.parent),
+                 "--reference", str(tmp_path / "other.json")]) == 0
+    rows = json.loads((out / "comparison.json").read_text())
+    assert [(r["kind"], r["algo"]) for r in rows] == [("algorithm", "emts"), ("reference", "expert-aggressive")]
+    assert rows[0]["peak_success_rate"] == pytest.approx(0.75) and rows[0]["final_success_rate_range"] == [0.5, 1.0]
+    md = (out / "comparison.md").read_text()
+    assert "| roundabout | expert-aggressive | 24 | 0.50 | 0.80 |" in md and "min-max" in md
+    (tmp_path / "bad.json").write_text(json.dumps({"table": {}}))
+    assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(tmp_path / "bad.json")]) != 0
+    assert "neither" in capsys.readouterr().err

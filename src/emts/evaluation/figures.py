@@ -1,10 +1,18 @@
 """``emts figures``: the paper's comparison figure (Fig. 4) regenerated from logged runs.
 
-Input: run directories (or folders containing them) written by ``emts train``; each holds
-``run_info.json`` (its config: algorithm and scenario) and an evaluation log CSV with the
-columns ``env_steps``, ``success_rate`` and ``completion_rate``. Output: one PNG with a
-column per scenario and a row per metric, one curve per algorithm (mean over seeds, shaded
-min–max), and a Markdown/JSON table of peak and final values.
+Input: run directories (or folders containing them) written by ``emts train``, or an
+experiment's committed results (``results/<grid>/``, written by ``emts experiment run``); each
+holds ``run_info.json`` (its config: algorithm and scenario) and an evaluation log CSV with the
+columns ``env_steps``, ``success_rate`` and ``completion_rate``. Output: one PNG with a column
+per scenario and a row per metric, one curve per algorithm (the mean over seeds, shaded from the
+lowest to the highest seed: min-max, not a confidence interval -- with 1-3 seeds there is too
+little for one), and a Markdown/JSON table of peak and final values.
+
+Reference drivers (the experts and the encoders driving alone, on the same evaluation seeds) go
+beside the table when their evaluations are given: ``emts evaluate --out DIR`` files
+(``evaluation.json``), lists of such summaries (``emts report``'s ``report.json``), or the
+``references.json`` files ``emts experiment references`` writes into the results folder (picked
+up automatically).
 """
 
 from __future__ import annotations
@@ -54,7 +62,8 @@ def _run_identity(run: Path) -> tuple[str, str]:
         raise UserError(f"{run / 'run_info.json'} is unreadable or not JSON") from None
     cfg = info.get("config") or {}
     algo = cfg.get("algo") or info.get("algo") or "unknown"
-    scenario = (cfg.get("env") or {}).get("scenario") or cfg.get("scenario") or info.get("scenario") or "unknown"
+    # a TrainConfig's own `scenario` names it (its env.scenario keeps the default); an EnvConfig has only that one
+    scenario = cfg.get("scenario") or (cfg.get("env") or {}).get("scenario") or info.get("scenario") or "unknown"
     return str(algo), str(scenario)
 
 
@@ -91,7 +100,94 @@ def _aggregate(curves: list[Curve], metric: str, grid: np.ndarray) -> tuple[np.n
             return np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
 
 
-def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = None) -> None:
+def _same_schedule(curves: list[Curve]) -> bool:
+    """Do the seeds evaluate at the same points (up to the few steps a decision overshoots)?"""
+    longest = max(curves, key=lambda c: len(c.env_steps)).env_steps
+    if len(longest) < 2:
+        return True
+    tol = 0.25 * float(np.median(np.diff(longest)))
+    for k in range(len(longest)):
+        pts = [int(c.env_steps[k]) for c in curves if len(c.env_steps) > k]
+        if max(pts) - min(pts) > tol:
+            return False
+    return True
+
+
+def series(curves: list[Curve], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(env steps, mean, min, max) over seeds. Seeds on one evaluation schedule (a grid's cells) are
+    matched evaluation by evaluation, so a run that stops a few steps later does not make the
+    curve's last point one seed's; other runs are interpolated on the union of their steps."""
+    if not _same_schedule(curves):
+        grid = np.unique(np.concatenate([c.env_steps for c in curves]))
+        return (grid, *_aggregate(curves, metric, grid))
+    n = max(len(c.env_steps) for c in curves)
+    x, mean, lo, hi = (np.zeros(n) for _ in range(4))
+    for k in range(n):
+        have = [c for c in curves if len(c.env_steps) > k]
+        v = np.array([c.values[metric][k] for c in have])
+        x[k] = np.mean([c.env_steps[k] for c in have])
+        mean[k], lo[k], hi[k] = v.mean(), v.min(), v.max()
+    return x, mean, lo, hi
+
+
+class Reference(NamedTuple):
+    """A driver evaluated alone (an expert, an encoder) on a scenario's evaluation seeds."""
+
+    scenario: str
+    policy: str
+    episodes: int
+    success_rate: float
+    completion_rate: float
+    source: str
+
+
+BAND = "min-max over seeds"
+
+
+def _reference_rows(obj, path: Path) -> list[dict]:
+    if isinstance(obj, dict) and isinstance(obj.get("summary"), dict):  # emts evaluate --out
+        return [obj["summary"]]
+    if isinstance(obj, dict) and isinstance(obj.get("references"), list):  # emts experiment references
+        return obj["references"]
+    if isinstance(obj, list) and all(isinstance(r, dict) for r in obj):  # emts report
+        return obj
+    raise UserError(f"reference file {path} is neither an `emts evaluate` evaluation.json nor a list of "
+                    "evaluation summaries")
+
+
+def load_references(paths: list[str]) -> list[Reference]:
+    """Reference drivers from JSON files (or folders searched for evaluation.json / references.json)."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files += sorted(p.rglob("evaluation.json")) + sorted(p.rglob("references.json"))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise UserError(f"reference file not found: {p}")
+    out = []
+    for f in files:
+        try:
+            obj = json.loads(f.read_text())
+        except (OSError, ValueError):
+            raise UserError(f"reference file {f} is unreadable or not JSON") from None
+        for r in _reference_rows(obj, f):
+            try:
+                out.append(Reference(str(r["scenario"]), str(r["policy"]), int(r.get("episodes", 0)),
+                                     float(r["success_rate"]), float(r["completion_rate"]), str(f)))
+            except (KeyError, TypeError, ValueError):
+                raise UserError(f"reference file {f}: each summary needs scenario, policy, success_rate and "
+                                "completion_rate") from None
+    return out
+
+
+def _order(names, preferred) -> list[str]:
+    names = set(names)
+    return [n for n in preferred if n in names] + sorted(names - set(preferred))
+
+
+def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = None,
+                      references: list[Reference] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,25 +195,27 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
 
     from emts.utils.io import atomic_path
 
-    scenarios = [s for s in SCENARIO_ORDER if any(c.scenario == s for c in curves)]
-    scenarios += sorted({c.scenario for c in curves} - set(scenarios))
-    algos = [a for a in ALGO_ORDER if any(c.algo == a for c in curves)]
-    algos += sorted({c.algo for c in curves} - set(algos))
+    scenarios = _order({c.scenario for c in curves}, SCENARIO_ORDER)
+    algos = _order({c.algo for c in curves}, ALGO_ORDER)
     colors = dict(zip(algos, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
     fig, axes = plt.subplots(len(METRICS), len(scenarios), figsize=(4.2 * len(scenarios), 3.2 * len(METRICS)),
                              squeeze=False, sharex="col")
     for j, scenario in enumerate(scenarios):
+        refs = [r for r in references if r.scenario == scenario]
+        best_ref = max(refs, key=lambda r: (r.success_rate, r.completion_rate)) if refs else None
         for i, (metric, label) in enumerate(METRICS):
             ax = axes[i][j]
             for algo in algos:
                 group = [c for c in curves if c.scenario == scenario and c.algo == algo and len(c.env_steps)]
                 if not group:
                     continue
-                grid = np.unique(np.concatenate([c.env_steps for c in group]))
-                mean, lo, hi = _aggregate(group, metric, grid)
-                ax.plot(grid, mean, label=f"{algo} ({len(group)})" if i == 0 and j == 0 else algo, color=colors[algo])
+                grid, mean, lo, hi = series(group, metric)
+                ax.plot(grid, mean, label=f"{algo} ({len(group)})", color=colors[algo])
                 if len(group) > 1:
                     ax.fill_between(grid, lo, hi, color=colors[algo], alpha=0.2)
+            if best_ref is not None:
+                ax.axhline(getattr(best_ref, metric), color="0.4", ls="--", lw=1,
+                           label=f"best driver alone ({best_ref.policy})")
             ax.set_ylim(-0.03, 1.03)
             ax.grid(alpha=0.3)
             if i == 0:
@@ -126,14 +224,16 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
                 ax.set_ylabel(label)
             if i == len(METRICS) - 1:
                 ax.set_xlabel("environment steps")
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    by_label = {}
+    by_label: dict = {}
     for ax in axes.flat:
-        for h, l in zip(*ax.get_legend_handles_labels()):
-            by_label.setdefault(l.split(" (")[0], h)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            key = lab.split(" (")[0] if not lab.startswith("best driver") else "best driver alone (dashed)"
+            by_label.setdefault(key, (h, lab))
+    labels = [k if k.startswith("best driver") else _seeds_label(k, curves) for k in by_label]
     ncol = max(1, min(len(by_label), 2 * len(scenarios)))  # a narrow figure wraps the legend
-    rows = -(-len(by_label) // ncol)
-    fig.legend(list(by_label.values()), list(by_label.keys()), loc="lower center", ncol=ncol, frameon=False)
+    rows = -(-len(by_label) // ncol) + 1
+    fig.legend([h for h, _ in by_label.values()], labels, loc="lower center", ncol=ncol, frameon=False,
+               title=f"mean over seeds (number of seeds); band: {BAND}", title_fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10 if len(scenarios) == 1 else 12)
     fig.tight_layout(rect=(0, 0.035 + 0.035 * rows, 1, 1))
@@ -142,22 +242,66 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
     plt.close(fig)
 
 
-def summary_table(curves: list[Curve]) -> list[dict]:
+def _seeds_label(algo: str, curves: list[Curve]) -> str:
+    counts = sorted({sum(1 for c in curves if c.algo == algo and c.scenario == s)
+                     for s in {c.scenario for c in curves if c.algo == algo}})
+    return f"{algo} ({'/'.join(map(str, counts))})"
+
+
+def summary_table(curves: list[Curve], references: list[Reference] = ()) -> list[dict]:
+    """Per scenario and algorithm: the mean over seeds of each seed's peak and final value (and
+    their min-max); then the reference drivers' single evaluations."""
     groups = defaultdict(list)
     for c in curves:
         if len(c.env_steps):
             groups[(c.scenario, c.algo)].append(c)
     rows = []
-    for (scenario, algo), group in sorted(groups.items()):
-        rows.append({
-            "scenario": scenario, "algo": algo, "runs": len(group),
-            "max_env_steps": int(max(c.env_steps.max() for c in group)),
-            "peak_success_rate": float(np.mean([c.values["success_rate"].max() for c in group])),
-            "final_success_rate": float(np.mean([c.values["success_rate"][-1] for c in group])),
-            "peak_completion_rate": float(np.mean([c.values["completion_rate"].max() for c in group])),
-            "final_completion_rate": float(np.mean([c.values["completion_rate"][-1] for c in group])),
-        })
+    def rank(name: str, order: tuple[str, ...]) -> int:
+        return order.index(name) if name in order else len(order)
+
+    for (scenario, algo) in sorted(groups, key=lambda k: (rank(k[0], SCENARIO_ORDER), k[0], rank(k[1], ALGO_ORDER), k[1])):
+        group = groups[(scenario, algo)]
+        row = {"kind": "algorithm", "scenario": scenario, "algo": algo, "runs": len(group), "band": BAND,
+               "max_env_steps": int(max(c.env_steps.max() for c in group)),
+               "min_env_steps": int(min(c.env_steps.max() for c in group))}
+        for metric in ("success_rate", "completion_rate"):
+            for what, fn in (("peak", lambda v: v.max()), ("final", lambda v: v[-1])):
+                vals = [float(fn(c.values[metric])) for c in group]
+                row[f"{what}_{metric}"] = float(np.mean(vals))
+                row[f"{what}_{metric}_range"] = [min(vals), max(vals)]
+        rows.append(row)
+    for r in sorted(references, key=lambda r: (r.scenario, r.policy)):
+        rows.append({"kind": "reference", "scenario": r.scenario, "algo": r.policy, "runs": 1, "episodes": r.episodes,
+                     "peak_success_rate": r.success_rate, "final_success_rate": r.success_rate,
+                     "peak_completion_rate": r.completion_rate, "final_completion_rate": r.completion_rate,
+                     "source": r.source})
     return rows
+
+
+def _rng(row: dict, key: str) -> str:
+    lo, hi = row.get(f"{key}_range", (None, None))
+    v = f"{row[key]:.2f}"
+    return v + (f" ({lo:.2f}-{hi:.2f})" if row.get("runs", 1) > 1 and lo is not None else "")
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| scenario | algorithm | seeds | env steps | peak success | final success | peak completion | "
+             "final completion |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in (r for r in rows if r.get("kind", "algorithm") == "algorithm"):
+        steps = (f"{r['max_env_steps']}" if r["min_env_steps"] == r["max_env_steps"]
+                 else f"{r['min_env_steps']}-{r['max_env_steps']}")
+        lines.append(f"| {r['scenario']} | {r['algo']} | {r['runs']} | {steps} | {_rng(r, 'peak_success_rate')} | "
+                     f"{_rng(r, 'final_success_rate')} | {_rng(r, 'peak_completion_rate')} | "
+                     f"{_rng(r, 'final_completion_rate')} |")
+    lines += ["", f"Peak and final: the mean over seeds of each seed's best and last evaluation; in brackets "
+                  f"the lowest and highest seed ({BAND})."]
+    refs = [r for r in rows if r.get("kind") == "reference"]
+    if refs:
+        lines += ["", "Drivers alone on the same evaluation seeds (experts and encoders, no search, no learning):", "",
+                  "| scenario | driver | episodes | success | completion |", "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {r['scenario']} | {r['algo']} | {r['episodes']} | {r['final_success_rate']:.2f} | "
+                  f"{r['final_completion_rate']:.2f} |" for r in refs]
+    return "\n".join(lines)
 
 
 def cmd_figures(args) -> int:
@@ -166,24 +310,31 @@ def cmd_figures(args) -> int:
     curves = [c for c in (load_curve(r) for r in _find_runs(args.runs)) if c is not None]
     if not curves:
         raise UserError("none of the runs has an evaluation log yet (eval.csv); train longer or check the paths")
+    # references.json files inside the inputs (emts experiment references) join the ones given
+    found = [str(f) for p in map(Path, args.runs) if p.is_dir() for f in sorted(p.rglob("references.json"))]
+    references = load_references(list(args.reference or ()) + found)
+    scenarios = {c.scenario for c in curves}
+    references = [r for r in references if r.scenario in scenarios]
     out = Path(args.out)
-    comparison_figure(curves, out / "comparison.png", args.title)
-    rows = summary_table(curves)
-    lines = ["| scenario | algorithm | runs | env steps | peak success | final success | peak completion | final completion |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    lines += [f"| {r['scenario']} | {r['algo']} | {r['runs']} | {r['max_env_steps']} | {r['peak_success_rate']:.2f} | "
-              f"{r['final_success_rate']:.2f} | {r['peak_completion_rate']:.2f} | {r['final_completion_rate']:.2f} |" for r in rows]
-    atomic_write_text(out / "comparison.md", "\n".join(lines) + "\n")
+    comparison_figure(curves, out / "comparison.png", args.title, references)
+    rows = summary_table(curves, references)
+    text = markdown_table(rows)
+    atomic_write_text(out / "comparison.md", text + "\n")
     atomic_write_json(out / "comparison.json", rows)
-    print("\n".join(lines))
+    print(text)
     print(f"\nwrote {out / 'comparison.png'}")
     return 0
 
 
 def register(sub) -> None:
     p = sub.add_parser("figures", help="regenerate the paper's comparison figure from logged runs",
-                       description="Success and completion rate vs environment steps, per scenario and algorithm.")
-    p.add_argument("runs", nargs="+", help="run directories, or folders that contain them")
+                       description="Success and completion rate vs environment steps, per scenario and algorithm "
+                                   f"(mean over seeds, band {BAND}), and a table of peak and final values.")
+    p.add_argument("runs", nargs="+", help="run directories, or folders that contain them (e.g. results/paper)")
     p.add_argument("--out", default="docs/figures", help="output folder for comparison.png/.md/.json")
     p.add_argument("--title", default=None)
+    p.add_argument("--reference", action="append", metavar="JSON",
+                   help="drivers evaluated alone on the same seeds (an `emts evaluate --out` evaluation.json, a "
+                        "report.json, or a folder of them); repeatable; references.json files under the inputs "
+                        "are read too")
     p.set_defaults(func=cmd_figures)
