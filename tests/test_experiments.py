@@ -257,3 +257,25 @@ def test_env_steps_per_decision_matches_the_algorithms():
         assert parts.adapter.decision_steps == entry.env_steps_per_decision, entry.algo
         checked.append(entry.algo)
     assert {"emts", "muzero"} <= set(checked)
+
+
+def test_reference_drivers_drive_the_seeds_and_env_of_the_cells_evaluation(tmp_path, capsys):
+    """`emts experiment references` evaluates on exactly the env and seeds the trainer evaluates a
+    cell on, so the drivers' success sits beside the algorithms' on the same maps."""
+    from emts.evaluation.evaluate import eval_seeds
+    from emts.experiments.grid import load_grid, train_config
+    from emts.experiments.references import reference_env
+    from emts.training import build
+
+    grid = load_grid(write_grid(tmp_path, """\
+        env_steps: 1000
+        scenarios: [roundabout, toy]
+        held_equal: {eval: {episodes: 24}, env: {eval_seed_start: 200000}}
+        algorithms: {muzero: {}, emts: {env_steps_per_decision: 10}}
+        """))
+    env, episodes = reference_env(grid, "roundabout")
+    cfg = train_config(next(c for c in grid.cells() if c.algo == "emts" and c.scenario == "roundabout"))
+    assert env == build.env_config(cfg) and env.scenario == "roundabout" and episodes == 24
+    assert eval_seeds(env, episodes, 0) == build.eval_seeds(cfg) == list(range(200000, 200024))
+    assert main(["experiment", "references", str(tmp_path / "grid.yaml"), "--scenario", "toy"]) == 2
+    assert "toy task has no reference drivers" in capsys.readouterr().err

@@ -74,6 +74,19 @@ def cmd_ship(args) -> int:
     return 0
 
 
+def cmd_references(args) -> int:
+    from emts.experiments.grid import load_grid
+    from emts.experiments.references import default_policies, write_references
+
+    grid = load_grid(args.grid)
+    layout = _layout(args, grid)
+    scenarios = [args.scenario] if args.scenario else [s for s in grid.scenarios if s != "toy"]
+    for s in scenarios:
+        out = write_references(grid, layout, s, args.policies or default_policies(), args.workers)
+        sys.stdout.write(f"wrote {out}\n")
+    return 0
+
+
 def _common(p) -> None:
     p.add_argument("grid", metavar="GRID.yaml", help="the grid file (e.g. configs/experiments/paper.yaml)")
     p.add_argument("--results", default=None, metavar="DIR", help="committed results (default results/<grid name>)")
@@ -110,3 +123,11 @@ def register(sub) -> None:
     h.add_argument("--out", default=None, metavar="DIR", help="default: the package's assets/agents/")
     h.add_argument("--json", action="store_true")
     h.set_defaults(func=cmd_ship)
+    f = esub.add_parser("references", help="the experts and encoders driving alone on each scenario's evaluation "
+                        "seeds (for the figure's table)")
+    _common(f)
+    f.add_argument("--scenario", default=None, help="one scenario (default: every scenario of the grid)")
+    f.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
+                   help="drivers (default: the built-in experts and the shipped encoders)")
+    f.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    f.set_defaults(func=cmd_references)
