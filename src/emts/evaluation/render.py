@@ -254,7 +254,7 @@ class _ShippedExperts:
 
     def __init__(self):
         from emts.experts.encoder import ExpertEnsemble
-        from emts.experts.train import resolve_decoder
+        from emts.experts.encoder import resolve_decoder
 
         self.ensemble = ExpertEnsemble.load_default()
         self.decoder = resolve_decoder(None)

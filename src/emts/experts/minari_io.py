@@ -257,7 +257,6 @@ class MinariDemos:
         try:
             dataset = minari.MinariDataset(data)
             meta = dataset.storage.metadata.get("emts")
-            episode_meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
         except (OSError, ValueError, KeyError, TypeError, AssertionError) as exc:
             raise _corrupt(data, type(exc).__name__) from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
@@ -266,6 +265,10 @@ class MinariDemos:
         if meta.get("format_version") != FORMAT_VERSION:
             raise UserError(f"{data} has emts Minari format version {meta.get('format_version')}, this emts reads "
                             f"{FORMAT_VERSION}; re-export it")
+        try:
+            episode_meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
+        except (OSError, ValueError, KeyError, TypeError, AssertionError) as exc:
+            raise _corrupt(data, type(exc).__name__) from None
         if any("seed" not in m for m in episode_meta):
             raise _corrupt(data, "an episode has no seed")
         return cls(data.parent, dataset, meta, episode_meta)
