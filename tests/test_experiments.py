@@ -135,15 +135,20 @@ def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_dra
     agents = tmp_path / "agents"
     assert main(["experiment", "ship", str(grid), "--runs", str(tmp_path / "runs" / "toy2"), "--out", str(agents),
                  "--json"]) == 0
-    meta = json.loads((agents / "toy.json").read_text())
+    meta = json.loads((agents / "toy" / "state.json").read_text())
     best = max((json.loads((tmp_path / "results" / "toy2" / "toy" / "emts" / f"seed{k}" / "cell.json").read_text())
                 ["best_eval"] for k in (0, 1)), key=lambda e: (e["success_rate"], e["completion_rate"], e["env_steps"]))
-    assert meta["evaluation"]["success_rate"] == pytest.approx(best["success_rate"])
-    assert meta["counters"]["env_steps"] == meta["evaluation"]["env_steps"]
+    assert meta["evals"][-1]["success_rate"] == pytest.approx(best["success_rate"])
+    assert meta["counters"]["env_steps"] == meta["evals"][-1]["env_steps"]
     cfg = from_dict(TrainConfig, meta["config"])
     assert cfg.scenario == "toy" and cfg.algo == "emts"
-    MuZeroNet.load(agents / "toy.safetensors")
-    assert (agents / "toy.safetensors").stat().st_size < 5_000_000
+    assert sorted(p.name for p in (agents / "toy").iterdir()) == ["model.safetensors", "state.json"]
+    assert (agents / "toy" / "model.safetensors").stat().st_size < 5_000_000
+    MuZeroNet.load(agents / "toy" / "model.safetensors")
+    from emts.training.agent import load_trained_agent
+
+    agent = load_trained_agent(agents / "toy")  # what pretrained:SCENARIO loads
+    assert agent.name == f"emts@{meta['counters']['env_steps']}"
 
 
 def test_time_limit_stops_the_running_cell_and_leaves_the_rest(tmp_path, capsys):
@@ -279,3 +284,13 @@ def test_reference_drivers_drive_the_seeds_and_env_of_the_cells_evaluation(tmp_p
     assert eval_seeds(env, episodes, 0) == build.eval_seeds(cfg) == list(range(200000, 200024))
     assert main(["experiment", "references", str(tmp_path / "grid.yaml"), "--scenario", "toy"]) == 2
     assert "toy task has no reference drivers" in capsys.readouterr().err
+
+
+def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path, capsys):
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=3000).replace("emts: {env_steps_per_decision: 10}",
+                                                                     "emts: {env_steps_per_decision: 10, hours_per_cell: 2}"))
+    assert main(["experiment", "run", str(grid), "--max-hours", "1", "--results", str(tmp_path / "results"),
+                 "--runs", str(tmp_path / "runs")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("not started: needs about 2 h (hours_per_cell), 1.00 h left") == 2, err
+    assert not (tmp_path / "runs").exists()

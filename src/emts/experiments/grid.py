@@ -13,13 +13,15 @@ A grid file is YAML::
       search: {num_simulations: 100, num_samples: 20}
       eval: {every_env_steps: 10000, episodes: 24}
     algorithms:                      # per-algorithm settings beneath the held-equal ones
-      emts: {env_steps_per_decision: 10, seeds: [0, 1, 2], settings: {experts: {...}}}
-      muzero: {}
+      emts: {env_steps_per_decision: 10, seeds: [0, 1, 2], hours_per_cell: 2.0, settings: {experts: {...}}}
+      muzero: {hours_per_cell: 3.0}
 
 Learner compute is held equal per env step, not per decision: EMTS decides once per 10-step
 skill and the per-step baselines every step, so the grid derives each algorithm's
 ``learner.replay_ratio`` and ``learner.min_replay_decisions`` from the two env-step rates and
-its ``env_steps_per_decision``; setting those keys by hand is an error. A cell's TrainConfig is
+its ``env_steps_per_decision``; setting those keys by hand is an error. ``hours_per_cell`` (the
+measured sizing, docs/experiments.md) keeps ``emts experiment run --max-hours`` from starting a
+cell that cannot finish before the time limit. A cell's TrainConfig is
 ``emts train``'s: defaults < the algorithm/scenario preset < held_equal < the algorithm's settings.
 """
 
@@ -41,7 +43,7 @@ from emts.training.names import ALGOS, TRAIN_SCENARIOS
 
 GRID_KEYS = ("name", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
              "held_equal", "algorithms")
-ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "settings")
+ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "settings")
 # TrainConfig keys the grid itself sets for every cell
 GRID_OWNED = {"algo": "the cell", "scenario": "the cell", "seed": "the cell (seeds)", "env_steps": "env_steps",
               "learner.replay_ratio": "updates_per_env_step", "learner.min_replay_decisions": "learning_starts_env_steps"}
@@ -72,6 +74,7 @@ class AlgorithmEntry:
     seeds: tuple[int, ...]
     env_steps_per_decision: int  # 10 for EMTS's 1 s skills, 1 for the per-step baselines
     settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    hours_per_cell: float | None = None  # measured sizing: a cell is not started with less time left
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,7 @@ class Cell:
     seed: int
     env_steps: int
     settings: Mapping[str, Any]  # the TrainConfig overrides of this cell (above the presets)
+    hours: float | None = None  # expected wall time of the whole cell (the grid's hours_per_cell)
 
     @property
     def id(self) -> str:
@@ -125,7 +129,7 @@ class Grid:
         data["learner"]["replay_ratio"] = float(self.updates_per_env_step * batch * spd)
         data["learner"]["min_replay_decisions"] = max(1, math.ceil(self.learning_starts_env_steps / spd))
         data.update(algo=entry.algo, scenario=scenario, seed=int(seed), env_steps=int(self.env_steps))
-        return Cell(self.name, entry.algo, scenario, int(seed), int(self.env_steps), _frozen(data))
+        return Cell(self.name, entry.algo, scenario, int(seed), int(self.env_steps), _frozen(data), entry.hours_per_cell)
 
     def select(self, pattern: str | None) -> list[Cell]:
         """Cells whose id (``scenario/algo/seedK``) matches one of the comma-separated shell patterns."""
@@ -225,8 +229,11 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
             raise UserError(f"{where} sets {clash[0]!r}, which is held equal (held_equal); set it in one place")
         spd = _number(f"{where}: key 'env_steps_per_decision'", spec.get("env_steps_per_decision", 1), integer=True,
                       low=1)
+        hours = spec.get("hours_per_cell")
+        if hours is not None:
+            hours = float(_number(f"{where}: key 'hours_per_cell'", hours, integer=False, low=0))
         entries.append(AlgorithmEntry(algo, _int_list(f"{where}: key 'seeds'", spec["seeds"]) if "seeds" in spec
-                                      else seeds, spd, _frozen(settings)))
+                                      else seeds, spd, _frozen(settings), hours))
     grid = Grid(name, path, env_steps, tuple(scenarios), upd, starts, _frozen(held), tuple(entries))
     if check_configs:
         for cell in grid.cells():

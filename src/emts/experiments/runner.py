@@ -142,6 +142,12 @@ class Runner:
                 outcomes += [CellOutcome(c, "skipped", states[c.id].env_steps, "time limit") for c in todo[i:]]
                 break
             st = states[cell.id]
+            if st.checkpoint_env_steps < 0 and cell.hours is not None and cell.hours * 3600.0 > self.time_left():
+                # a cell started from 0 must finish in this working period: runs/ may not outlive it
+                note = f"needs about {cell.hours:g} h (hours_per_cell), {self.time_left() / 3600:.2f} h left"
+                self.log(f"[{i + 1}/{len(todo)}] {cell.id}: not started: {note}")
+                outcomes.append(CellOutcome(cell, "skipped", st.env_steps, note))
+                continue
             if st.config_changed:
                 note = (f"the grid now sets {', '.join(st.config_changed[:3])}{' ...' if len(st.config_changed) > 3 else ''}"
                         f" differently from the run that started this cell; move {self.layout.results_dir(cell)} "

@@ -1,17 +1,17 @@
 """``emts experiment ship``: the best network of a scenario's cells into the package's assets.
 
-Layout (read by ``emts.load_agent("pretrained:<scenario>")``)::
+Layout (what ``emts.load_agent("pretrained:<scenario>")`` and ``emts evaluate --policy
+pretrained:<scenario>`` read; the folder has a checkpoint's shape, so the trained-agent loader
+reads it as one)::
 
-    src/emts/assets/agents/<scenario>.safetensors   the network: MuZeroNet.save's file (weights and the
-                                                    network config in its metadata; no optimiser, no replay)
-    src/emts/assets/agents/<scenario>.json          {"format": 1, "kind": "emts_pretrained_agent",
-                                                     "config": the run's TrainConfig dict,
-                                                     "counters": {"env_steps": N},  (the schedules' step)
-                                                     "evaluation": that network's evaluation row,
-                                                     "source": {grid, cell, checkpoint, git_commit}}
-
-``config`` and ``counters`` carry the same keys as a checkpoint's ``state.json``, so the loader
-builds the agent the way ``emts.training.agent.load_trained_agent`` does.
+    src/emts/assets/agents/<scenario>/model.safetensors   the network: MuZeroNet.save's file (weights and
+                                                          the network config in its metadata; no optimiser,
+                                                          no replay; a few MB)
+    src/emts/assets/agents/<scenario>/state.json          {"format": 1, "kind": "emts_pretrained_agent",
+                                                           "config": the run's TrainConfig dict,
+                                                           "counters": {"env_steps": N},  (the schedules' step)
+                                                           "evals": [that network's evaluation row],
+                                                           "source": {grid, cell, checkpoint, git_commit}}
 """
 
 from __future__ import annotations
@@ -71,15 +71,15 @@ def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", ou
                         f"(`emts experiment run {grid.source} --cells '{scenario}/{algo}/*'`)")
     ev, src, cell_id, st = max(cands, key=lambda c: _eval_key(c[0]))
     MuZeroNet.load(src / "model.safetensors")  # a readable network, or a one-line error before anything is written
-    out_dir = Path(out_dir) if out_dir is not None else DEFAULT_AGENTS_DIR
-    weights, meta = out_dir / f"{scenario}.safetensors", out_dir / f"{scenario}.json"
+    out_dir = (Path(out_dir) if out_dir is not None else DEFAULT_AGENTS_DIR) / scenario
+    weights, meta = out_dir / "model.safetensors", out_dir / "state.json"
     with atomic_path(weights) as tmp:
         shutil.copyfile(src / "model.safetensors", tmp)
     info = {"format": AGENT_FORMAT, "kind": AGENT_KIND, "config": st["config"],
-            "counters": {"env_steps": int(st["counters"]["env_steps"])}, "evaluation": ev,
+            "counters": {"env_steps": int(st["counters"]["env_steps"])}, "evals": [ev],
             "source": {"grid": grid.name, "cell": cell_id, "checkpoint": st.get("checkpoint", src.name),
                        "git_commit": git_commit()}}
     atomic_write_json(meta, info)
     return {"scenario": scenario, "algo": algo, "cell": cell_id, "env_steps": info["counters"]["env_steps"],
             "success_rate": ev.get("success_rate"), "completion_rate": ev.get("completion_rate"),
-            "weights": str(weights), "config": str(meta), "bytes": weights.stat().st_size}
+            "agent": str(out_dir), "bytes": weights.stat().st_size}
