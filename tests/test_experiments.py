@@ -294,3 +294,53 @@ def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path
     err = capsys.readouterr().err
     assert err.count("not started: needs about 2 h (hours_per_cell), 1.00 h left") == 2, err
     assert not (tmp_path / "runs").exists()
+
+
+def test_final_evaluation_env_is_the_cells_env_with_its_settings(tmp_path, capsys):
+    from emts.experiments.grid import final_env, load_grid, train_config
+    from emts.training import build
+
+    grid = load_grid(write_grid(tmp_path, """\
+        env_steps: 1000
+        scenarios: [highway]
+        held_equal: {env: {traffic_density: 0.2}}
+        final_evaluations: {heldout_maps: {maps: heldout}}
+        algorithms: {muzero: {}}
+        """))
+    cell = grid.cells()[0]
+    env = final_env(grid, cell, "heldout_maps")
+    assert env.maps == "heldout" and env.traffic_density == 0.2 and env.scenario == "highway"
+    assert env.eval_seed_start == build.env_config(train_config(cell)).eval_seed_start
+    bad = write_grid(tmp_path, (tmp_path / "grid.yaml").read_text().replace("maps: heldout", "mapz: heldout"), "bad.yaml")
+    assert main(["experiment", "status", str(bad)]) == 2
+    assert "final evaluation heldout_maps" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_metadrive_cell_trains_exports_and_gets_its_final_evaluation(tmp_path, capsys):
+    """A tiny MuZero cell on the real highway: trained, exported, then its last network evaluated on
+    the held-out maps by `emts evaluate`; status shows that evaluation (about 2 minutes)."""
+    grid = write_grid(tmp_path, """\
+        name: tiny
+        env_steps: 40
+        scenarios: [highway]
+        learning_starts_env_steps: 20
+        held_equal:
+          search: {num_simulations: 4}
+          eval: {episodes: 1, workers: 1, every_env_steps: 1000}
+          selfplay: {workers: 1, groups: 1}
+          log: {progress: false, tensorboard: false}
+        final_evaluations: {heldout_maps: {maps: heldout}}
+        algorithms: {muzero: {}}
+        """)
+    out = subprocess.run([*EMTS, "experiment", "run", str(grid)], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=900)
+    assert out.returncode == 0, out.stderr
+    assert "final evaluation heldout_maps" in out.stderr
+    final = json.loads((tmp_path / "results" / "tiny" / "highway" / "muzero" / "seed0" / "final_heldout_maps.json")
+                       .read_text())
+    assert final["env"]["maps"] == "heldout" and final["summary"]["episodes"] == 1 and final["env_steps"] >= 40
+    assert main(["experiment", "status", str(grid), "--json", "--results", str(tmp_path / "results" / "tiny"),
+                 "--runs", str(tmp_path / "runs" / "tiny")]) == 0
+    cell = json.loads(capsys.readouterr().out)["cells"][0]
+    assert cell["state"] == "done" and cell["final_evaluations"]["heldout_maps"]["episodes"] == 1

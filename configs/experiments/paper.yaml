@@ -43,6 +43,11 @@ held_equal:
   checkpoint: {every_env_steps: 10000, every_minutes: 10.0, keep: 3}
   log: {tensorboard: false, every_decisions: 500}
 
+# The curves are on the paper's maps (training and evaluation share them, as in the paper); each
+# finished cell's last network is also evaluated once on maps it never trained on.
+final_evaluations:
+  heldout_maps: {maps: heldout}
+
 algorithms:
   emts:
     env_steps_per_decision: 10   # one 1 s skill of 10 env steps per decision

@@ -45,8 +45,12 @@ def cmd_status(args) -> int:
     layout = _layout(args, grid)
     states = [cell_state(c, layout, config_json(train_config(c))) for c in grid.select(args.cells)]
     if args.json:
+        from emts.experiments.state import final_summaries
+
+        cells = [{**s.to_json(layout), "final_evaluations": final_summaries(layout, s.cell, grid.final_evaluations)}
+                 for s in states]
         sys.stdout.write(json.dumps({"grid": grid.name, "results": str(layout.results), "runs": str(layout.runs),
-                                     "cells": [s.to_json(layout) for s in states]}, sort_keys=True) + "\n")
+                                     "cells": cells}, sort_keys=True) + "\n")
         return 0
     width = max(len(s.cell.id) for s in states)
     for s in states:

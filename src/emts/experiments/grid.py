@@ -12,6 +12,8 @@ A grid file is YAML::
       env: {protocol: paper}
       search: {num_simulations: 100, num_samples: 20}
       eval: {every_env_steps: 10000, episodes: 24}
+    final_evaluations:               # a finished cell's last network is also evaluated on these envs
+      heldout_maps: {maps: heldout}  # (EnvConfig keys over the cell's env; the same episodes and seeds)
     algorithms:                      # per-algorithm settings beneath the held-equal ones
       emts: {env_steps_per_decision: 10, seeds: [0, 1, 2], hours_per_cell: 2.0, settings: {experts: {...}}}
       muzero: {hours_per_cell: 3.0}
@@ -42,7 +44,7 @@ from emts.errors import UserError
 from emts.training.names import ALGOS, TRAIN_SCENARIOS
 
 GRID_KEYS = ("name", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
-             "held_equal", "algorithms")
+             "held_equal", "algorithms", "final_evaluations")
 ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "settings")
 # TrainConfig keys the grid itself sets for every cell
 GRID_OWNED = {"algo": "the cell", "scenario": "the cell", "seed": "the cell (seeds)", "env_steps": "env_steps",
@@ -108,6 +110,7 @@ class Grid:
     learning_starts_env_steps: int
     held_equal: Mapping[str, Any]
     algorithms: tuple[AlgorithmEntry, ...]
+    final_evaluations: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
 
     def cells(self) -> list[Cell]:
         """All cells, seed-major (every algorithm's seed 0 first, so a first figure exists early)."""
@@ -234,11 +237,35 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
             hours = float(_number(f"{where}: key 'hours_per_cell'", hours, integer=False, low=0))
         entries.append(AlgorithmEntry(algo, _int_list(f"{where}: key 'seeds'", spec["seeds"]) if "seeds" in spec
                                       else seeds, spd, _frozen(settings), hours))
-    grid = Grid(name, path, env_steps, tuple(scenarios), upd, starts, _frozen(held), tuple(entries))
+    finals = data.get("final_evaluations") or {}
+    if not isinstance(finals, dict) or any(not isinstance(k, str) or not k.replace("_", "").replace("-", "").isalnum()
+                                           or not isinstance(v, dict) for k, v in finals.items()):
+        raise UserError(f"{src}: key 'final_evaluations' must map plain names to env settings, e.g. "
+                        "{heldout_maps: {maps: heldout}}")
+    grid = Grid(name, path, env_steps, tuple(scenarios), upd, starts, _frozen(held), tuple(entries), _frozen(finals))
     if check_configs:
         for cell in grid.cells():
-            train_config(cell)
+            cfg = train_config(cell)
+            for fname in grid.final_evaluations:
+                final_env(grid, cell, fname, cfg)
     return grid
+
+
+def final_env(grid: Grid, cell: Cell, name: str, cfg=None):
+    """The EnvConfig of the cell's final evaluation ``name``: the env it is evaluated in during
+    training, with the evaluation's env settings over it."""
+    from emts.config import from_dict, to_dict
+    from emts.envs.config import EnvConfig
+    from emts.training import build
+    from emts.training.presets import merge
+
+    cfg = cfg if cfg is not None else train_config(cell)
+    if cell.scenario == "toy":
+        raise UserError(f"grid {grid.name}: final_evaluations need a MetaDrive scenario, and {cell.id} is the toy task")
+    try:
+        return from_dict(EnvConfig, merge(to_dict(build.env_config(cfg)), thaw(grid.final_evaluations[name])), "env.")
+    except UserError as exc:
+        raise UserError(f"grid {grid.name}, final evaluation {name}: {exc}") from None
 
 
 def _check_owned(where: str, keys: set[str]) -> None:

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from emts.errors import UserError
-from emts.experiments.export import best_eval, export_cell
-from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, train_config
-from emts.experiments.state import Layout, cell_state
+from emts.experiments.export import export_cell
+from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, final_env, train_config
+from emts.experiments.state import Layout, cell_state, checkpoint_state, final_path
 from emts.utils.io import atomic_write_json, atomic_write_text
 
 BEST_DIR = "best"
@@ -130,11 +130,12 @@ class Runner:
         states = {c.id: cell_state(c, self.layout, config_json(train_config(c))) for c in cells}
         # finish what was started first, then the missing cells in grid order (seed-major)
         todo = [c for c in cells if states[c.id].state == "partial"] + [c for c in cells if states[c.id].state == "missing"]
-        outcomes = [CellOutcome(c, "done", states[c.id].env_steps, "already done") for c in cells
-                    if states[c.id].state == "done"]
-        n_done = len(outcomes)
-        self.log(f"grid {self.grid.name}: {len(cells)} cells selected, {n_done} done, {len(todo)} to train"
+        done = [c for c in cells if states[c.id].state == "done"]
+        outcomes = [CellOutcome(c, "done", states[c.id].env_steps, "already done") for c in done]
+        self.log(f"grid {self.grid.name}: {len(cells)} cells selected, {len(done)} done, {len(todo)} to train"
                  + (f", time limit in {self.time_left() / 3600:.2f} h" if self.deadline is not None else ""))
+        for cell in done:
+            self.final_evaluations(cell, "[done]")
         for i, cell in enumerate(todo):
             if self.time_left() <= 0:
                 left = len(todo) - i
@@ -190,6 +191,7 @@ class Runner:
         steps = max(after.checkpoint_env_steps, 0)
         if rc == 0 and steps >= cell.env_steps:
             self.log(f"{tag} {cell.id}: done at {steps} env steps")
+            self.final_evaluations(cell, tag)
             return CellOutcome(cell, "done", steps)
         if why in ("time limit", "interrupted"):
             self.log(f"{tag} {cell.id}: stopped ({why}) at {steps} env steps; it resumes from there")
@@ -198,6 +200,42 @@ class Runner:
             return CellOutcome(cell, "stopped", steps, why)
         self.log(f"{tag} {cell.id}: training failed (exit code {rc}); see the error above; its run is in {run_dir}")
         return CellOutcome(cell, "failed", steps, f"exit code {rc}")
+
+    def final_evaluations(self, cell: Cell, tag: str) -> None:
+        """Evaluate a finished cell's last network on the grid's final-evaluation envs (``emts
+        evaluate`` in a process, under the same time limit); results/.../final_<name>.json."""
+        import yaml
+
+        names = [n for n in self.grid.final_evaluations if not final_path(self.layout, cell, n).is_file()]
+        if not names or self.time_left() <= 0:
+            return
+        run_dir = self.layout.run_dir(cell)
+        st = checkpoint_state(run_dir)
+        if st is None or st["counters"]["env_steps"] < cell.env_steps:
+            self.log(f"{tag} {cell.id}: final evaluation {', '.join(names)} needs the cell's last checkpoint, which is "
+                     "not on this machine")
+            return
+        cfg = train_config(cell)
+        for name in names:
+            if self.time_left() <= 0:
+                return
+            out = run_dir / f"final_{name}"
+            atomic_write_text(out / "env.yaml", yaml.safe_dump({"env": config_json(final_env(self.grid, cell, name, cfg))}))
+            self.log(f"{tag} {cell.id}: final evaluation {name} ({cfg.eval.episodes} episodes)")
+            rc, why = self._supervise([sys.executable, "-m", "emts.cli", "evaluate", "--scenario", cell.scenario,
+                                       "--policy", str(run_dir), "--episodes", str(cfg.eval.episodes), "--workers",
+                                       str(cfg.eval.workers), "--config", str(out / "env.yaml"), "--out", str(out)],
+                                      run_dir)
+            if rc != 0 or not (out / "evaluation.json").is_file():
+                self.log(f"{tag} {cell.id}: final evaluation {name} did not finish ({why}); it runs next time")
+                if why == "interrupted":
+                    raise KeyboardInterrupt
+                return
+            ev = json.loads((out / "evaluation.json").read_text())
+            atomic_write_json(final_path(self.layout, cell, name), {
+                "name": name, "cell": cell.id, "env_steps": int(st["counters"]["env_steps"]),
+                "env": yaml.safe_load((out / "env.yaml").read_text())["env"], "summary": ev["summary"],
+                "episodes": ev.get("episodes", [])})
 
     def _supervise(self, cmd: list[str], run_dir: Path) -> tuple[int, str]:
         """Run one trainer; SIGTERM it at the deadline (it checkpoints), SIGKILL after the grace period."""

@@ -56,6 +56,23 @@ class CellState:
                 "run_dir": str(layout.run_dir(self.cell))}
 
 
+def final_path(layout: Layout, cell: Cell, name: str) -> Path:
+    """The committed result of the cell's final evaluation ``name`` (grid key final_evaluations)."""
+    return layout.results_dir(cell) / f"final_{name}.json"
+
+
+def final_summaries(layout: Layout, cell: Cell, names) -> dict:
+    out = {}
+    for name in names:
+        try:
+            s = json.loads(final_path(layout, cell, name).read_text())["summary"]
+            out[name] = {k: s.get(k) for k in ("episodes", "success_rate", "completion_rate", "crash_rate",
+                                               "out_of_road_rate", "timeout_rate")}
+        except (OSError, ValueError, KeyError):
+            out[name] = None
+    return out
+
+
 def _num(v):
     try:
         f = float(v)
