@@ -53,6 +53,8 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
         d = _fake_run(tmp_path / "res", f"s{k}", "emts", "highway", rows)
         (d / "run_info.json").write_text(json.dumps({"config": {"algo": "emts", "scenario": "roundabout",
                                                                 "env": {"scenario": "highway"}}}))
+        (d / "final_heldout_maps.json").write_text(json.dumps({"name": "heldout_maps", "summary": {
+            "episodes": 24, "success_rate": 0.25 * k, "completion_rate": 0.5}}))
     curves = [load_curve(tmp_path / "res" / f"s{k}") for k in (0, 1)]
     assert {c.scenario for c in curves} == {"roundabout"}
     x, mean, lo, hi = series(curves, "success_rate")
@@ -68,10 +70,13 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(ref.parent),
                  "--reference", str(tmp_path / "other.json")]) == 0
     rows = json.loads((out / "comparison.json").read_text())
-    assert [(r["kind"], r["algo"]) for r in rows] == [("algorithm", "emts"), ("reference", "expert-aggressive")]
+    assert [(r["kind"], r["algo"]) for r in rows] == [("algorithm", "emts"), ("final_evaluation", "emts"),
+                                                      ("reference", "expert-aggressive")]
+    assert rows[1]["success_rate"] == pytest.approx(0.125) and rows[1]["episodes"] == 48
     assert rows[0]["peak_success_rate"] == pytest.approx(0.75) and rows[0]["final_success_rate_range"] == [0.5, 1.0]
     md = (out / "comparison.md").read_text()
     assert "| roundabout | expert-aggressive | 24 | 0.50 | 0.80 |" in md and "min-max" in md
+    assert "| roundabout | emts | heldout_maps | 2 | 48 | 0.12 (0.00-0.25) | 0.50 |" in md
     (tmp_path / "bad.json").write_text(json.dumps({"table": {}}))
     assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(tmp_path / "bad.json")]) != 0
     assert "neither" in capsys.readouterr().err

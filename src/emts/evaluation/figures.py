@@ -284,6 +284,32 @@ def _rng(row: dict, key: str) -> str:
     return v + (f" ({lo:.2f}-{hi:.2f})" if row.get("runs", 1) > 1 and lo is not None else "")
 
 
+def load_final_evaluations(runs: list[Path]) -> list[dict]:
+    """Per scenario, algorithm and final evaluation (``final_<name>.json`` of `emts experiment run`:
+    the last network on other envs, e.g. held-out maps): mean success and completion over seeds."""
+    groups: dict = defaultdict(list)
+    for run in runs:
+        finals = sorted(run.glob("final_*.json"))
+        if not finals:
+            continue
+        algo, scenario = _run_identity(run)
+        for f in finals:
+            try:
+                d = json.loads(f.read_text())
+                groups[(scenario, algo, str(d["name"]))].append(d["summary"])
+            except (OSError, ValueError, KeyError):
+                raise UserError(f"{f} is not a final evaluation of `emts experiment run`") from None
+    rows = []
+    for (scenario, algo, name), sums in sorted(groups.items()):
+        rows.append({"kind": "final_evaluation", "scenario": scenario, "algo": algo, "evaluation": name,
+                     "runs": len(sums), "episodes": int(sum(x.get("episodes", 0) for x in sums)),
+                     "success_rate": float(np.mean([x["success_rate"] for x in sums])),
+                     "completion_rate": float(np.mean([x["completion_rate"] for x in sums])),
+                     "success_rate_range": [float(min(x["success_rate"] for x in sums)),
+                                            float(max(x["success_rate"] for x in sums))]})
+    return rows
+
+
 def markdown_table(rows: list[dict]) -> str:
     lines = ["| scenario | algorithm | seeds | env steps | peak success | final success | peak completion | "
              "final completion |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -295,6 +321,15 @@ def markdown_table(rows: list[dict]) -> str:
                      f"{_rng(r, 'final_completion_rate')} |")
     lines += ["", f"Peak and final: the mean over seeds of each seed's best and last evaluation; in brackets "
                   f"the lowest and highest seed ({BAND})."]
+    finals = [r for r in rows if r.get("kind") == "final_evaluation"]
+    if finals:
+        lines += ["", "The last network of each seed, evaluated once more (final evaluations of the grid, e.g. on "
+                      "maps never trained on):", "",
+                  "| scenario | algorithm | evaluation | seeds | episodes | success | completion |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {r['scenario']} | {r['algo']} | {r['evaluation']} | {r['runs']} | {r['episodes']} | "
+                  f"{_rng(r, 'success_rate')} | "
+                  f"{r['completion_rate']:.2f} |" for r in finals]
     refs = [r for r in rows if r.get("kind") == "reference"]
     if refs:
         lines += ["", "Drivers alone on the same evaluation seeds (experts and encoders, no search, no learning):", "",
@@ -307,7 +342,8 @@ def markdown_table(rows: list[dict]) -> str:
 def cmd_figures(args) -> int:
     from emts.utils.io import atomic_write_json, atomic_write_text
 
-    curves = [c for c in (load_curve(r) for r in _find_runs(args.runs)) if c is not None]
+    runs = _find_runs(args.runs)
+    curves = [c for c in (load_curve(r) for r in runs) if c is not None]
     if not curves:
         raise UserError("none of the runs has an evaluation log yet (eval.csv); train longer or check the paths")
     # references.json files inside the inputs (emts experiment references) join the ones given
@@ -318,6 +354,7 @@ def cmd_figures(args) -> int:
     out = Path(args.out)
     comparison_figure(curves, out / "comparison.png", args.title, references)
     rows = summary_table(curves, references)
+    rows[len(rows) - len(references):len(rows) - len(references)] = load_final_evaluations(runs)
     text = markdown_table(rows)
     atomic_write_text(out / "comparison.md", text + "\n")
     atomic_write_json(out / "comparison.json", rows)
