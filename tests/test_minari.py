@@ -137,7 +137,8 @@ def test_efficient_imitate_reads_the_minari_copy(demos):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
 
 
-def test_bad_datasets_and_folders_are_one_line_errors(demos, tmp_path):
+def test_bad_datasets_and_folders_are_one_line_errors(demos, tmp_path, capsys):
+    from emts.cli import main
     from emts.experts.minari_io import MinariDemos, export_minari
 
     npz, root = demos
@@ -146,15 +147,15 @@ def test_bad_datasets_and_folders_are_one_line_errors(demos, tmp_path):
         export_minari(npz, root, progress=False)
     blocker = tmp_path / "file.txt"
     blocker.write_text("x")
-    r = run_cli("experts", "export", str(npz), "--out", str(blocker / "sub"))
-    assert r.returncode != 0 and "cannot write" in one_line_error(r.stderr)
+    assert main(["experts", "export", str(npz), "--out", str(blocker / "sub")]) != 0
+    assert "cannot write" in one_line_error(capsys.readouterr().err)
     # a truncated HDF5 file
     bad = tmp_path / "bad"
     shutil.copytree(root, bad)
     h5 = bad / DATASET_ID / "data" / "main_data.hdf5"
     h5.write_bytes(h5.read_bytes()[:2000])
-    r = run_cli("experts", "train", "--data", str(bad), "--out", str(tmp_path / "e.safetensors"), "--train.epochs", "1")
-    assert r.returncode != 0 and "corrupt" in one_line_error(r.stderr)
+    assert main(["experts", "train", "--data", str(bad), "--out", str(tmp_path / "e.safetensors"), "--train.epochs", "1"]) != 0
+    assert "corrupt" in one_line_error(capsys.readouterr().err)
     assert not (tmp_path / "e.safetensors").exists()
     # unreadable metadata, and a Minari dataset that emts did not write
     meta = bad / DATASET_ID / "data" / "metadata.json"

@@ -105,19 +105,20 @@ def test_drawn_chosen_path_is_black_where_it_should_be():
     assert with_path[row, col].max() < 60 and without[row, col].min() > 60  # black line over grey road
 
 
-def test_bad_input_is_one_line_and_writes_nothing(tmp_path):
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
+    from emts.cli import main
+
+    def error(*args) -> str:
+        assert main(["render", *args]) != 0
+        return one_line_error(capsys.readouterr().err)
+
     out = tmp_path / "none"
-    r = run_cli("render", "--scenario", "highway", "--policy", "no-such-policy", "--out", str(out))
-    assert r.returncode != 0 and "unknown policy" in one_line_error(r.stderr)
-    assert not out.exists()
+    assert "unknown policy" in error("--scenario", "highway", "--policy", "no-such-policy", "--out", str(out))
     blocker = tmp_path / "file.txt"
     blocker.write_text("x")
-    r = run_cli("render", "--scenario", "highway", "--policy", "expert-aggressive", "--out", str(blocker / "sub"))
-    assert r.returncode != 0 and "cannot write" in one_line_error(r.stderr)
-    r = run_cli("render", "--scenario", "moon", "--policy", "expert-aggressive", "--out", str(out))
-    assert r.returncode != 0 and "scenario" in one_line_error(r.stderr)
-    r = run_cli("render", "--scenario", "highway", "--policy", "encoder:/no/such.safetensors", "--out", str(out))
-    assert r.returncode != 0 and "not found" in one_line_error(r.stderr)
-    r = run_cli("render", "--scenario", "highway", "--policy", "expert-aggressive", "--episodes", "0", "--out", str(out))
-    assert r.returncode != 0 and "--episodes" in one_line_error(r.stderr)
+    assert "cannot write" in error("--scenario", "highway", "--policy", "expert-aggressive", "--out", str(blocker / "sub"))
+    assert "scenario" in error("--scenario", "moon", "--policy", "expert-aggressive", "--out", str(out))
+    assert "not found" in error("--scenario", "highway", "--policy", "encoder:/no/such.safetensors", "--out", str(out))
+    assert "--episodes" in error("--scenario", "highway", "--policy", "expert-aggressive", "--episodes", "0",
+                                 "--out", str(out))
     assert not out.exists()

@@ -208,7 +208,7 @@ def write_gif(frames: list[np.ndarray], path: Path, fps: float, hold_last_s: flo
     from emts.utils.io import atomic_path
 
     ms = int(round(1000 / fps))
-    images = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=128) for f in frames]
+    images = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=256) for f in frames]
     durations = [ms] * (len(images) - 1) + [max(ms, int(hold_last_s * 1000))]
     with atomic_path(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0,
