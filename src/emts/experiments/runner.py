@@ -165,7 +165,9 @@ class Runner:
         run_dir = self.layout.run_dir(cell)
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "cell.yaml", cell_yaml(cell))
-        resume = st.checkpoint_env_steps >= 0 or (run_dir / "config.json").is_file()
+        resume = st.checkpoint_env_steps >= 0
+        if not resume:  # nothing to continue: a fresh run (emts train rewrites config.json and the logs)
+            shutil.rmtree(run_dir / BEST_DIR, ignore_errors=True)
         start_steps = max(st.checkpoint_env_steps, 0)
         if st.checkpoint_env_steps >= cell.env_steps:  # trained, not exported yet
             update_best(run_dir)
