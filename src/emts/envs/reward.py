@@ -52,3 +52,60 @@ def reward_terms(cfg: RewardConfig, progress_m: float, speed_kmh: float, action:
 
 def total_reward(cfg: RewardConfig, terms: RewardTerms) -> float:
     return cfg.c1 * terms.driving + cfg.c2 * terms.speed + cfg.c3 * terms.jerk + cfg.c4 * terms.termination
+
+
+# -- the paper protocol: the authors' terms (REFERENCE.md §2b) ---------------------------------------
+# The authors reward one decision (a 1 s skill); emts steps at 0.1 s and a skill's reward is the sum
+# of its steps' rewards. So the per-decision amounts (heading, jerk, slow speed) are paid a tenth
+# per step, the broken-line penalty once at the decision's last step, and the terminal value
+# *replaces* the decision: the ending step pays ``terminal - (this decision's earlier rewards)``,
+# so a skill that ends the episode sums to exactly the terminal value.
+
+
+class PaperStepState(NamedTuple):
+    progress_m: float  # metres along the route this step
+    lateral_offset_m: float  # from the centre of the ego's lane
+    lane_width_m: float
+    heading_error_rad: float  # ego heading minus the lane's, wrapped to [-pi, pi]
+    jerk: float  # |change of acceleration| / 0.1 s, m/s^3
+    speed_mps: float
+    on_broken_line: bool  # only counted at a decision's last step
+    decisions_left: int  # whole decisions before the time limit
+
+
+class PaperRewardTerms(NamedTuple):
+    driving: float  # driving_per_m * progress * lateral factor
+    speed: float  # slow-speed penalty (+ the roundabout's speed bonus)
+    jerk: float
+    termination: float  # on the last step: terminal value - everything else this decision
+    heading: float
+    broken_line: float
+
+
+def paper_terminal_value(spec, outcome: Outcome, decisions_left: int) -> float | None:
+    """The decision's reward when the episode ends in it (``spec``: a PaperRewardSpec), else None."""
+    if outcome.success:
+        return spec.success + spec.success_per_decision_left * max(0, decisions_left)
+    if outcome.crash:
+        return spec.crash
+    if outcome.out_of_road:
+        return spec.out_of_road
+    if outcome.timeout:
+        return spec.timeout
+    return None
+
+
+def paper_step_terms(spec, avg_speed_mps: float, decision_steps: int, s: PaperStepState, outcome: Outcome,
+                     decision_return_so_far: float) -> PaperRewardTerms:
+    """One 0.1 s step's terms; their sum is the step's reward."""
+    lateral = float(np.clip(1.0 - spec.lateral_weight * abs(s.lateral_offset_m) / s.lane_width_m, 0.0, 1.0))
+    driving = spec.driving_per_m * s.progress_m * lateral
+    heading = -spec.heading_per_rad * abs(s.heading_error_rad) / decision_steps
+    jerk = -spec.jerk_weight * max(float(np.tanh((s.jerk - spec.jerk_threshold) / spec.jerk_scale)), 0.0) / decision_steps
+    slow = -spec.slow_penalty if s.speed_mps < avg_speed_mps - spec.slow_margin_mps else 0.0
+    speed = (slow + spec.speed_bonus_per_mps * s.speed_mps) / decision_steps
+    broken = spec.broken_line if s.on_broken_line else 0.0
+    dense = driving + heading + jerk + speed + broken
+    terminal = paper_terminal_value(spec, outcome, s.decisions_left)
+    termination = 0.0 if terminal is None else terminal - decision_return_so_far - dense
+    return PaperRewardTerms(driving, speed, jerk, termination, heading, broken)

@@ -25,7 +25,8 @@ import numpy as np
 
 from emts.envs.config import SCENARIOS, EnvConfig
 from emts.envs.offline import prepare_metadrive
-from emts.envs.reward import Outcome, reward_terms, total_reward
+from emts.envs.reward import (Outcome, PaperRewardTerms, PaperStepState, paper_step_terms, reward_terms,
+                              total_reward)
 from emts.errors import UserError
 
 OBS_SHAPE = (5, 84, 84)
@@ -40,23 +41,80 @@ def check_scenario(name: str) -> str:
 
 def metadrive_config(cfg: EnvConfig, render_3d: bool = False) -> dict[str, Any]:
     """The MetaDrive config of a scenario (shared by the emts env and the bare benchmark)."""
-    return dict(
-        map=MAP_OF[cfg.scenario],
+    spec = cfg.spec
+    common = dict(
         traffic_density=cfg.density,
-        num_scenarios=cfg.eval_seed_start + cfg.eval_seeds,
-        start_seed=0,
-        map_config=dict(lane_num=cfg.lanes),
         horizon=None,  # the time limit is emts's (a timeout, reported as truncation)
         crash_vehicle_done=True,
         crash_object_done=True,
-        out_of_road_done=True,
+        out_of_road_done=True,  # with MetaDrive's on_continuous_line_done: touching a solid line ends it
         use_render=render_3d,
         log_level=50,
         random_traffic=False,  # traffic follows the seed: same seed, same episode
+        # MetaDrive recycles vehicle objects across resets, and a recycled car carries Bullet state
+        # (wheels, solver caches) into the next episode: the same seed then drifts by 1e-11..1e-6 m
+        # depending on what the process simulated before. Fresh objects every reset make it exact.
+        force_destroy=True,
         resolution_size=84,
         distance=30,
         norm_pixel=True,
     )
+    if spec.train_maps is None:  # strict: one map per seed, MetaDrive's map shortcut as always
+        return dict(map=spec.block_sequence, num_scenarios=cfg.eval_seed_start + cfg.eval_seeds, start_seed=0,
+                    map_config=dict(lane_num=cfg.lane_range[0]), **common)
+    from metadrive.component.pgblock.first_block import FirstPGBlock
+
+    from emts.envs.traffic import block_dist_config
+
+    lanes = cfg.lane_range
+    return dict(
+        block_dist_config=block_dist_config(lanes[1]),  # MetaDrive rejects blocks above 5 lanes (retrying forever)
+        # a lane count other than MetaDrive's 2-3 needs the map as a block sequence (the shortcut asserts)
+        map_config=dict(type="block_sequence", config=spec.block_sequence, lane_num=lanes[0]),
+        num_scenarios=spec.map_seeds_needed, start_seed=0,
+        traffic_mode="trigger",  # "released" placement is emts's traffic manager's (emts.envs.traffic)
+        random_spawn_lane_index=False,
+        agent_configs={"default_agent": dict(use_special_color=True, spawn_lane_index=(
+            FirstPGBlock.NODE_1, FirstPGBlock.NODE_2, min(spec.start_lane, lanes[0] - 1)))},
+        **common,
+    )
+
+
+def metadrive_env_class(cfg: EnvConfig):
+    """The MetaDrive env class of a scenario: the ego-frame view, plus emts's map and traffic
+    managers where the record asks for them (:mod:`emts.envs.traffic`)."""
+    from emts.envs.bev import ego_frame_metadrive_class
+
+    base = ego_frame_metadrive_class()
+    spec = cfg.spec
+    if not spec.traffic.emts_manager:
+        return base
+    from emts.envs.traffic import manager_classes
+
+    _, map_manager_cls, traffic_manager_cls = manager_classes()
+    lanes, widths = cfg.lane_range, spec.lane_width_m
+
+    class ProtocolMetaDrive(base):
+        def setup_engine(self):
+            super().setup_engine()
+            maps = map_manager_cls()
+            maps.lanes, maps.lane_width_m = lanes, widths
+            traffic = traffic_manager_cls()
+            traffic.spec = spec.traffic
+            self.engine.update_manager("map_manager", maps)
+            self.engine.update_manager("traffic_manager", traffic)
+
+    return ProtocolMetaDrive
+
+
+def route_length_middle_lane(navigation, road_network) -> float:
+    """Route length summed over the middle lane of every road of the route (the authors' rule)."""
+    cps = navigation.checkpoints
+    total = 0.0
+    for a, b in zip(cps[:-1], cps[1:]):
+        lanes = road_network.graph[a][b]
+        total += float(lanes[len(lanes) // 2].length)
+    return total
 
 
 def _heading_of(lane) -> float:
@@ -108,27 +166,46 @@ class DrivingEnv(gym.Env):
         prepare_metadrive(render_3d=False)
         from metadrive.component.pgblock.intersection import InterSection
 
-        from emts.envs.bev import ego_frame_metadrive_class
-
         # U-turn lanes exist only when the block is built with them (a class flag in MetaDrive).
-        InterSection._enable_u_turn_flag = self.cfg.scenario == "intersection" and "uturn" in self.cfg.intersection_tasks
-        return ego_frame_metadrive_class()(metadrive_config(self.cfg))
+        InterSection._enable_u_turn_flag = "X" in self.cfg.spec.block_sequence and "uturn" in self.cfg.intersection_tasks
+        md = metadrive_env_class(self.cfg)(metadrive_config(self.cfg))
+        md.lazy_init()  # the engine and its managers exist before the first reset (the traffic seed is set on them)
+        return md
+
+    def _draw_task(self, seed: int) -> str:
+        """Strict: tasks cycle with the seed. Paper: a U-turn with the record's share, else one of
+        the other tasks uniformly; drawn from the episode seed."""
+        tasks = self.cfg.intersection_tasks
+        share = self.cfg.spec.uturn_share
+        if share is None:
+            return tasks[seed % len(tasks)]
+        rng = np.random.default_rng([seed, 0x7A5C])
+        others = [t for t in tasks if t != "uturn"]
+        if "uturn" in tasks and (not others or rng.random() < share):
+            return "uturn"
+        return others[int(rng.integers(len(others)))]
 
     def _choose_intersection_task(self, seed: int) -> None:
         """Pick the task for this seed and steer MetaDrive's navigation to its exit."""
-        tasks = self.cfg.intersection_tasks
-        self.task = tasks[seed % len(tasks)]
+        self.task = self._draw_task(seed)
         nav = self.vehicle.navigation
         road_network = self._md.engine.current_map.road_network
-        spawn = self.vehicle.lane
-        spawn_heading = _heading_of(spawn)
+        blocks = self._md.engine.current_map.blocks
+        block = blocks[-1]  # the task's turn is at the last block (an X); earlier blocks are driven through
+        if len(blocks) == 2:
+            entry_heading = _heading_of(self.vehicle.lane)
+            uturn_dest = "->"  # the entry road, driven back out through the U-turn lane
+        else:
+            pre = block.pre_block_socket
+            entry = road_network.get_lane((pre.positive_road.start_node, pre.positive_road.end_node, 0))
+            entry_heading = float(entry.heading_theta_at(entry.length))
+            uturn_dest = pre.negative_road.end_node
         exits = {}
-        block = self._md.engine.current_map.blocks[-1]
         for sock in block.get_socket_list():
             lane = road_network.get_lane((sock.positive_road.start_node, sock.positive_road.end_node, 0))
-            exits[_classify_turn(_heading_of(lane) - spawn_heading)] = sock.positive_road.end_node
-        if "uturn" in tasks:
-            exits["uturn"] = "->"  # the entry road, driven back out through the U-turn lane
+            exits[_classify_turn(_heading_of(lane) - entry_heading)] = sock.positive_road.end_node
+        if "uturn" in self.cfg.intersection_tasks:
+            exits["uturn"] = uturn_dest
         dest = exits.get(self.task)
         if dest is None:
             raise RuntimeError(f"intersection map has no exit for task {self.task!r}: {sorted(exits)}")
@@ -159,7 +236,12 @@ class DrivingEnv(gym.Env):
             for ob in self._md.observations.values():
                 if hasattr(ob, "stack_past_pos"):
                     ob.stack_past_pos.clear()
-        o, _ = self._md.reset(seed=int(seed))
+        spec = self.cfg.spec
+        self.map_seed = self.cfg.map_seed(int(seed))
+        traffic = self._md.engine.traffic_manager
+        if hasattr(traffic, "episode_seed"):
+            traffic.episode_seed = int(seed)  # the map comes from the map seed, the traffic from the episode
+        o, _ = self._md.reset(seed=self.map_seed)
         self.seed_used = int(seed)
         if self.cfg.scenario == "intersection":
             self._choose_intersection_task(seed)
@@ -167,10 +249,18 @@ class DrivingEnv(gym.Env):
         self._prev_action = np.zeros(2)
         self._steps = 0
         self._return = 0.0
-        self._last_travelled = float(self.vehicle.navigation.travelled_length)
-        self.route_length = float(self.vehicle.navigation.total_length)
+        self._decision_return = 0.0
+        self._prev_speed = float(self.vehicle.speed)
+        self._prev_accel = 0.0
+        nav = self.vehicle.navigation
+        self._last_travelled = float(nav.travelled_length)
+        road_network = self._md.engine.current_map.road_network
+        self.route_length = (route_length_middle_lane(nav, road_network) if spec.time_limit == "decisions"
+                             else float(nav.total_length))
         self.max_steps = self.cfg.max_steps(self.route_length)
+        lanes = len(road_network.graph[nav.checkpoints[0]][nav.checkpoints[1]])
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
+                              "protocol": self.cfg.protocol, "map_seed": self.map_seed, "lanes": lanes,
                               "route_length_m": self.route_length, "time_limit": self.max_steps,
                               "speed_mps": float(self.vehicle.speed), **self.progress_info()}
 
@@ -192,8 +282,15 @@ class DrivingEnv(gym.Env):
         terminated = bool(md_terminated or success or crash or out_of_road)
         timeout = (not terminated) and self._steps >= self.max_steps
         outcome = Outcome(success, crash and not success, out_of_road and not success, timeout)
-        terms = reward_terms(self.cfg.reward, progress, float(self.vehicle.speed_km_h), a, self._prev_action, outcome)
-        r = total_reward(self.cfg.reward, terms)
+        if self.cfg.spec.reward == "paper":
+            terms = self._paper_terms(progress, outcome)
+            r = float(sum(terms))
+            self._decision_return += r
+            if self._steps % self.cfg.spec.decision_steps == 0:
+                self._decision_return = 0.0
+        else:
+            terms = reward_terms(self.cfg.reward, progress, float(self.vehicle.speed_km_h), a, self._prev_action, outcome)
+            r = total_reward(self.cfg.reward, terms)
         self._prev_action = a
         self._return += r
         info = {
@@ -203,6 +300,25 @@ class DrivingEnv(gym.Env):
             "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
         }
         return self._obs(o), float(r), terminated, timeout, info
+
+    def _paper_terms(self, progress_m: float, outcome: Outcome) -> PaperRewardTerms:
+        """The authors' terms at this 0.1 s step (:func:`emts.envs.reward.paper_step_terms`)."""
+        spec = self.cfg.spec
+        v = self.vehicle
+        speed = float(v.speed)
+        accel = (speed - self._prev_speed) / 0.1
+        jerk = abs(accel - self._prev_accel) / 0.1
+        self._prev_speed, self._prev_accel = speed, accel
+        lane = v.lane
+        long, lat = lane.local_coordinates(v.position)
+        heading_error = float((v.heading_theta - lane.heading_theta_at(long) + math.pi) % (2 * math.pi) - math.pi)
+        decision_end = self._steps % spec.decision_steps == 0
+        state = PaperStepState(progress_m=progress_m, lateral_offset_m=float(lat), lane_width_m=float(lane.width_at(long)),
+                               heading_error_rad=heading_error, jerk=jerk, speed_mps=speed,
+                               on_broken_line=bool(v.on_broken_line) and decision_end,
+                               decisions_left=max(0, self.max_steps - self._steps) // spec.decision_steps)
+        return paper_step_terms(spec.paper_reward, spec.avg_speed_mps, spec.decision_steps, state, outcome,
+                                self._decision_return)
 
     def progress_info(self) -> dict[str, float]:
         """``time_left`` (fraction of the time limit) and ``route_completion`` now, as in ``info``."""
@@ -231,8 +347,9 @@ def make_env(scenario: str, config: EnvConfig | None = None, **overrides: Any) -
 
 
 def register_envs() -> None:
+    """``emts/<scenario>-v0`` (the strict protocol) and ``emts/<scenario>-paper-v0``."""
     for name in SCENARIOS:
-        env_id = f"emts/{name}-v0"
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="emts.envs.scenarios:DrivingEnv", kwargs={"scenario": name},
-                         disable_env_checker=True)
+        for env_id, protocol in ((f"emts/{name}-v0", "strict"), (f"emts/{name}-paper-v0", "paper")):
+            if env_id not in gym.registry:
+                gym.register(id=env_id, entry_point="emts.envs.scenarios:DrivingEnv",
+                             kwargs={"scenario": name, "protocol": protocol}, disable_env_checker=True)

@@ -18,21 +18,23 @@ from emts.envs.config import EnvConfig
 
 def _rate_bare(cfg: EnvConfig, steps: int, seed: int) -> float:
     from emts.envs.offline import prepare_metadrive
-    from emts.envs.scenarios import metadrive_config
+    from emts.envs.scenarios import metadrive_config, metadrive_env_class
 
     prepare_metadrive()
     from metadrive.envs.top_down_env import TopDownMetaDrive
 
-    env = TopDownMetaDrive(metadrive_config(cfg))
+    # the paper protocol's maps and traffic need emts's managers; strict runs stock MetaDrive
+    cls = metadrive_env_class(cfg) if cfg.spec.traffic.emts_manager else TopDownMetaDrive
+    env = cls(metadrive_config(cfg))
     try:
         s = cfg.eval_seed_start + seed
-        env.reset(seed=s)
+        env.reset(seed=cfg.map_seed(s))
         t0 = time.perf_counter()
         for _ in range(steps):
             _, _, term, trunc, _ = env.step([0.0, 0.5])
             if term or trunc:
                 s += 1
-                env.reset(seed=s)
+                env.reset(seed=cfg.map_seed(s))
         return steps / (time.perf_counter() - t0)
     finally:
         env.close()
@@ -104,6 +106,7 @@ def bench_env(cfg: EnvConfig, steps: int, workers: int = 1, seed: int = 0, round
         inner.append(share)
     out = {
         "scenario": cfg.scenario,
+        "protocol": cfg.protocol,
         "steps": steps,
         "rounds": rounds,
         "bare_metadrive_steps_per_s": float(np.median(bare)),

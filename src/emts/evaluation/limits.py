@@ -5,7 +5,9 @@ destination in ``steps`` steps would have succeeded under every limit of at leas
 one set of episodes answers "success at limit L" for every L at once, with the same rule the
 environment applies (:meth:`emts.envs.config.EnvConfig.max_steps`, a minimum mean speed over the
 route). The paper wants a limit at which a car that only follows traffic times out while one
-that overtakes gets through.
+that overtakes gets through. Under the paper protocol the rule is the authors' (``int(route /
+speed) + 1`` decisions of 1 s), with the speed in km/h; its own limit is ``avg_speed_mps * 3.6``
+(18 / 23.4 / 14.4 km/h), which :func:`protocol_speed_kmh` gives.
 """
 
 from __future__ import annotations
@@ -18,9 +20,17 @@ from emts.evaluation.evaluate import EpisodeResult
 
 
 def successes_within(results: Sequence[EpisodeResult], cfg: EnvConfig, min_mean_speed_kmh: float) -> int:
-    """Episodes that reached the destination within the limit ``route / min_mean_speed_kmh``."""
-    at = replace(cfg, time_limit=None, min_mean_speed_kmh=float(min_mean_speed_kmh))
-    return sum(1 for r in results if r.success and r.steps <= at.max_steps(r.route_length_m))
+    """Episodes that reached the destination within the protocol's limit at ``min_mean_speed_kmh``."""
+    at = replace(cfg, time_limit=None, min_mean_speed_kmh=None)
+    return sum(1 for r in results if r.success and r.steps <= at.max_steps_at(r.route_length_m, float(min_mean_speed_kmh)))
+
+
+def protocol_speed_kmh(cfg: EnvConfig) -> float:
+    """The speed of the protocol's own time limit (what the env enforces without overrides)."""
+    spec = cfg.spec
+    if cfg.min_mean_speed_kmh is not None:
+        return float(cfg.min_mean_speed_kmh)
+    return float(spec.avg_speed_mps * 3.6) if spec.time_limit == "decisions" else float(spec.min_mean_speed_kmh)
 
 
 def limit_table(results_by_policy: dict[str, Sequence[EpisodeResult]], cfg: EnvConfig,
