@@ -145,6 +145,8 @@ def test_bad_datasets_and_folders_are_one_line_errors(demos, tmp_path, capsys):
     # exporting over an existing dataset, or into a folder that cannot be written
     with pytest.raises(UserError, match="already holds"):
         export_minari(npz, root, progress=False)
+    assert export_minari(npz, root, progress=False, replace=True)["episodes"] == 3  # what a collect rerun does
+    assert MinariDemos.open(root).seeds == [0, 1, 2] and [p.name for p in root.iterdir()] == ["emts"]
     blocker = tmp_path / "file.txt"
     blocker.write_text("x")
     assert main(["experts", "export", str(npz), "--out", str(blocker / "sub")]) != 0

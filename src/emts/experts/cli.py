@@ -27,14 +27,14 @@ def cmd_collect(args) -> int:
         print(f"missing seeds (worker failures; rerun to retry): {manifest['missing_seeds']}")
         return 1
     if args.format == "minari":
-        return _export(args.out, str(Path(args.out) / "minari"), None, None)
+        return _export(args.out, str(Path(args.out) / "minari"), None, None, replace=True)
     return 0
 
 
-def _export(data: str, out: str, name: str | None, decoder: str | None) -> int:
+def _export(data: str, out: str, name: str | None, decoder: str | None, replace: bool = False) -> int:
     from emts.experts.minari_io import export_minari
 
-    r = export_minari(data, out, name, decoder)
+    r = export_minari(data, out, name, decoder, replace=replace)
     print(f"Minari dataset {r['dataset_id']}: {r['episodes']} episodes, {r['steps']} steps -> {r['path']} "
           f"(read it with MINARI_DATASETS_PATH={r['root']} and minari.load_dataset('{r['dataset_id']}'))")
     return 0
@@ -153,7 +153,8 @@ def register(sub) -> None:
                    help="mixed control: chance that the expert takes over at each learner decision")
     c.add_argument("--takeover-steps", type=int, default=20, help="mixed control: steps the expert drives once it takes over")
     c.add_argument("--format", choices=("npz", "minari"), default="npz",
-                   help="minari: also write the dataset as a Minari dataset under DIR/minari/ (emts experts export)")
+                   help="minari: also write the dataset as a Minari dataset under DIR/minari/ (emts experts export; "
+                        "a rerun replaces that copy)")
     add_config_args(c, EnvConfig, prefix="env.")
     c.set_defaults(func=cmd_collect)
 

@@ -142,11 +142,12 @@ def _episode_metadata(ep: dict[str, Any]) -> dict[str, Any]:
 
 
 def export_minari(src: str | Path, out: str | Path, dataset_name: str | None = None, decoder_path: str | None = None,
-                  progress: bool = True) -> dict[str, Any]:
+                  progress: bool = True, replace: bool = False) -> dict[str, Any]:
     """Write the npz dataset ``src`` as a Minari dataset under the datasets root ``out``; returns a summary.
 
     Written into a hidden folder of ``out`` and moved into place at the end: an interrupted
-    export leaves no half-written dataset behind."""
+    export leaves no half-written dataset behind. ``replace``: an existing copy of the same id is
+    replaced (``collect --format minari`` rerun on a grown dataset), otherwise it is an error."""
     from tqdm import tqdm
 
     from emts.experts.dataset import DemoDataset
@@ -159,7 +160,7 @@ def export_minari(src: str | Path, out: str | Path, dataset_name: str | None = N
     did = dataset_name or dataset_id(ds.scenario, ds.expert)
     out = Path(out)
     target = out / did
-    if target.exists():
+    if target.exists() and not replace:
         raise UserError(f"{target} already holds a Minari dataset; delete it or choose another --out")
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -208,6 +209,8 @@ def export_minari(src: str | Path, out: str | Path, dataset_name: str | None = N
         ns_meta = tmp_root / NAMESPACE / "namespace_metadata.json"
         if ns_meta.is_file() and not (out / NAMESPACE / ns_meta.name).exists():
             shutil.copy2(ns_meta, out / NAMESPACE / ns_meta.name)
+        if target.exists():  # replace: swap the old copy out only once the new one is complete
+            os.replace(target, tmp_root / "previous")
         os.replace(tmp_root / did, target)
     except OSError as exc:
         raise UserError(f"cannot write the Minari dataset to {out}: {exc.strerror or type(exc).__name__}") from None
