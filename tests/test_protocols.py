@@ -30,7 +30,7 @@ def test_six_records_with_the_papers_facts():
     assert hw.lanes == (4, 6) and hw.lane_width_m == (3.0, 4.0) and hw.start_lane == 2
     assert hw.traffic.mode == rb.traffic.mode == "released" and ix.traffic.mode == "trigger"
     assert hw.traffic.speed_kmh == 18.0 and hw.traffic.speed_spread_kmh == 2.0
-    assert ix.uturn_share == pytest.approx(4 / 12)
+    assert ix.uturn_share == pytest.approx(4 / 12) and ix.uturn_extra_m == 35.0
     strict = scenario_spec("highway", "strict")
     assert strict.lanes == (3, 3) and strict.train_maps is None and strict.reward == "emts"
 
@@ -222,5 +222,33 @@ def test_paper_highway_real_map_traffic_and_time_limit():
             assert not (term or trunc)
         speeds = [v.speed_km_h for v in traffic.traffic_vehicles]
         assert max(speeds) < 21.0 and np.median(speeds) > 8.0
+    finally:
+        env.close()
+
+
+def test_paper_intersection_tasks_turn_at_the_last_junction():
+    """SXSX: the task's exit is on the last block; a U-turn goes back out of it and gets the
+    authors' 35 m; the time limit is the decision rule on that length."""
+    from emts.envs.scenarios import make_env, route_length_middle_lane
+
+    env = make_env("intersection", config=EnvConfig(scenario="intersection", protocol="paper"))
+    try:
+        seen = set()
+        for seed in (0, 10, 30):  # all on map 0; their tasks: uturn, straight, left
+            _, info = env.reset(seed=seed)
+            seen.add(info["task"])
+            nav = env.vehicle.navigation
+            net = env.metadrive.engine.current_map.road_network
+            last = env.metadrive.engine.current_map.blocks[-1]
+            assert last.ID == "X"
+            if info["task"] == "uturn":
+                assert nav.checkpoints[-1] == last.pre_block_socket.negative_road.end_node
+            else:
+                assert nav.checkpoints[-1] in {s.positive_road.end_node for s in last.get_socket_list()}
+            extra = 35.0 if info["task"] == "uturn" else 0.0
+            route = route_length_middle_lane(nav, net) + extra
+            assert info["route_length_m"] == pytest.approx(route)
+            assert info["time_limit"] == (int(route / 4.0) + 1) * 10
+        assert seen == {"uturn", "straight", "left"}
     finally:
         env.close()

@@ -106,6 +106,7 @@ class ScenarioSpec:
     goal: str = "a random exit of the last block"
     intersection_tasks: tuple[str, ...] = ()
     uturn_share: Optional[float] = None  # None: tasks cycle with the seed (strict)
+    uturn_extra_m: float = 0.0  # added to a U-turn route's length for the time limit (the authors: 35 m)
 
     @property
     def map_seeds_needed(self) -> int:
@@ -175,4 +176,5 @@ register_scenario(ScenarioSpec(scenario="intersection", block_sequence="SXSX", a
                                                    emts_manager=True),
                                paper_reward=PaperRewardSpec(broken_line=-0.4),
                                intersection_tasks=("straight", "left", "right", "uturn"), uturn_share=4 / 12,
+                               uturn_extra_m=35.0,
                                **_PAPER))

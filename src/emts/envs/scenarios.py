@@ -257,6 +257,8 @@ class DrivingEnv(gym.Env):
         road_network = self._md.engine.current_map.road_network
         self.route_length = (route_length_middle_lane(nav, road_network) if spec.time_limit == "decisions"
                              else float(nav.total_length))
+        if self.task == "uturn":
+            self.route_length += spec.uturn_extra_m
         self.max_steps = self.cfg.max_steps(self.route_length)
         lanes = len(road_network.graph[nav.checkpoints[0]][nav.checkpoints[1]])
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
