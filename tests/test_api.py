@@ -27,17 +27,17 @@ def doc_example() -> str:
     return code
 
 
-def untrained_highway_checkpoint(path: Path, simulations: int = 4) -> Path:
-    """An EMTS checkpoint for the highway with a freshly initialised network: the shipped skill
-    decoder and expert encoders, a real search, no training (seconds instead of minutes)."""
+def untrained_highway_checkpoint(path: Path, simulations: int = 4, algo: str = "emts") -> Path:
+    """A checkpoint for the highway with a freshly initialised network (EMTS: the shipped skill
+    decoder and expert encoders), a real search, no training (seconds instead of minutes)."""
     from emts.config import from_dict, to_dict
     from emts.networks.muzero import MuZeroNet
     from emts.training import build
     from emts.training.config import TrainConfig
     from emts.training.presets import merge, preset_for
 
-    cfg = from_dict(TrainConfig, merge(preset_for("emts", "highway"),
-                                       {"algo": "emts", "scenario": "highway", "search": {"num_simulations": simulations}}))
+    cfg = from_dict(TrainConfig, merge(preset_for(algo, "highway"),
+                                       {"algo": algo, "scenario": "highway", "search": {"num_simulations": simulations}}))
     net = MuZeroNet(build.build_parts(cfg).network_config)
     path.mkdir(parents=True, exist_ok=True)
     net.save(path / "model.safetensors")

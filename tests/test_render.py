@@ -75,6 +75,24 @@ def test_search_agent_frames_show_candidates_and_experts(tmp_path):
     assert image.shape == (560, 560, 3) and image.dtype == np.uint8
 
 
+def test_per_step_baseline_gets_one_frame_per_skill_length(tmp_path):
+    """A MuZero-style run acts per step: a frame covers T = 10 of its steps, with the driven path
+    and the shipped experts' intentions, no candidates (its children are actions, not skills)."""
+    from emts.envs.scenarios import make_env
+    from emts.evaluation.render import Policy, render_episode
+
+    policy = Policy(str(untrained_highway_checkpoint(tmp_path / "mz", simulations=4, algo="muzero")))
+    env = make_env("highway", time_limit=40)
+    try:
+        frames, result = render_episode(env, policy, 100003, horizon=10, max_decisions=2)
+    finally:
+        env.close()
+    assert result["decisions"] == 2 and result["steps"] == 20 and len(frames) == 3
+    for f in frames[:2]:
+        assert f.chosen is None and f.candidates == () and len(f.driven) == 11
+        assert [n for n, _ in f.experts] == ["expert-normal", "expert-aggressive", "expert-cruise"]
+
+
 def test_geometry_puts_a_decoded_path_where_the_car_goes():
     """Full throttle, straight: the path runs along the ego's heading; a left steer bends it to the
     ego's left (MetaDrive's frame: heading theta, left = +90 degrees)."""

@@ -329,20 +329,28 @@ def render_episode(env, policy: Policy, seed: int, horizon: int = 10, max_decisi
             if len(props) < 2:  # an encoder agent (one expert) or a baseline: show the shipped experts too
                 props = policy.shipped().proposals(obs, scene.speed_mps)
             actions = list(skill)
+            per_step = len(actions) == 1  # a MuZero-style baseline: one frame per T of its steps
+            if per_step:
+                chosen = None
         else:
             props = policy.shipped().proposals(obs, scene.speed_mps)
-            actions = None
+            actions, per_step = None, True
         experts = tuple((name, predicted_paths(a, scene)) for name, a in props)
         driven = [(scene.ego.x, scene.ego.y)]
         k = 0
-        while True:  # one decision: the skill's T actions, or T steps of a per-step driver
-            a = actions[k] if actions is not None else policy.driver.act(obs, env)
+        while True:  # one decision: the skill's T actions, or T steps of a per-step driver / baseline
+            if not per_step:
+                a = actions[k]
+            elif k == 0 and actions is not None:
+                a = actions[0]
+            else:
+                a = policy.driver.act(obs, env) if policy.driver is not None else policy.agent.act(obs, info)[0]
             obs, _, term, trunc, info = env.step(a)
             steps += 1
             k += 1
             driven.append(tuple(env.vehicle.position))
             done = bool(term or trunc)
-            if done or k >= (len(actions) if actions is not None else horizon):
+            if done or k >= (horizon if per_step else len(actions)):
                 break
         decisions += 1
         caption = (f"{policy.spec[-28:]} seed {seed}  step {steps - k:4d}  {speed_kmh:5.1f} km/h  "
@@ -400,8 +408,8 @@ def render(req: RenderRequest, progress: bool = True) -> dict[str, Any]:
     out = Path(req.out)
     policy = Policy(req.policy)  # a bad spec or folder fails here, before MetaDrive starts
     check_writable(out)
-    horizon = 10
-    if policy.driver is not None:
+    horizon = 10  # steps per frame of per-step policies (drivers, MuZero-style baselines): the skill length
+    if policy.driver is not None or policy.agent.decoder is None:
         horizon = int(policy.shipped().decoder.horizon)
     mp4 = req.mp4 and mp4_available()
     env = make_env(req.env.scenario, config=req.env)
