@@ -222,6 +222,19 @@ def test_paper_highway_real_map_traffic_and_time_limit():
             assert not (term or trunc)
         speeds = [v.speed_km_h for v in traffic.traffic_vehicles]
         assert max(speeds) < 21.0 and np.median(speeds) > 8.0
+        # full throttle into the pack: the decision the episode ends in sums to the terminal value
+        decision = []
+        for step in range(61, 1000):
+            _, r, term, trunc, info = env.step(np.array([1.0, 0.0]))
+            decision = [r] if step % 10 == 1 else decision + [r]
+            if term or trunc:
+                break
+        assert term or trunc
+        from emts.envs.reward import paper_terminal_value
+
+        outcome = Outcome(info["success"], info["crash"], info["out_of_road"], info["timeout"])
+        left = (env.max_steps - info["steps"]) // 10
+        assert sum(decision) == pytest.approx(paper_terminal_value(env.cfg.spec.paper_reward, outcome, left), abs=1e-9)
     finally:
         env.close()
 
