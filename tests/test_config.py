@@ -77,7 +77,8 @@ def _train_configs():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "configs"
-    return sorted(p for p in root.rglob("*.yaml") if p.parent.name != "scenarios")
+    # scenarios/ holds env configs, experiments/ experiment grids (tests/test_experiments.py)
+    return sorted(p for p in root.rglob("*.yaml") if p.parent.name not in ("scenarios", "experiments"))
 
 
 @pytest.mark.parametrize("path", _train_configs(), ids=lambda p: f"{p.parent.name}/{p.name}")
@@ -108,3 +109,40 @@ def test_comparison_configs_share_the_budget_and_learning_compute():
     assert len({(c.eval.every_env_steps, c.eval.episodes) for c in cfgs.values()}) == 1
     assert len({c.learner.min_replay_decisions * steps_per_decision[n] for n, c in cfgs.items()}) == 1
     assert len({(c.search.num_simulations, c.search.num_samples) for c in cfgs.values()}) == 1
+
+
+def test_the_emts_recipe_is_the_default_on_the_driving_scenarios_only():
+    from types import SimpleNamespace
+
+    from emts.training.cli import load_train_config
+
+    none = SimpleNamespace(config_file=None)
+    emts = load_train_config(none, algo="emts", scenario="roundabout")
+    assert emts.network.speed_input and emts.targets.discount == 0.97 and emts.experts.primitive_children == 4
+    toy = load_train_config(none, algo="emts", scenario="toy")
+    assert not toy.network.speed_input and toy.targets.discount == 0.9 and toy.experts.primitive_children == 0
+    muzero = load_train_config(none, algo="muzero", scenario="highway")
+    assert not muzero.network.speed_input and muzero.targets.discount == 0.99 and muzero.learner.replay_ratio == 8
+
+
+def test_yaml_bases_by_name_and_by_file(tmp_path):
+    from types import SimpleNamespace
+
+    from emts.config import to_dict
+    from emts.training.cli import load_train_config
+    from emts.training.config import TrainConfig
+
+    def load(text: str, name: str = "c.yaml"):
+        (tmp_path / name).write_text(text)
+        return load_train_config(SimpleNamespace(config_file=str(tmp_path / name)))
+
+    paper = load("base: paper\nalgo: emts\n")  # every recipe key back at its TrainConfig default
+    defaults = to_dict(TrainConfig())
+    assert to_dict(paper)["network"] == defaults["network"] and to_dict(paper)["targets"] == defaults["targets"]
+    (tmp_path / "parent.yaml").write_text("base: demo\nenv_steps: 123\n")
+    child = load("base: parent.yaml\nseed: 7\n")
+    assert (child.env_steps, child.seed, child.env.traffic_density) == (123, 7, 0.1)
+    for text, needle in (("base: nowhere\n", "unknown base"), ("base: missing.yaml\n", "no YAML file"),
+                         ("base: c.yaml\n", "names itself")):
+        with pytest.raises(UserError, match=needle):
+            load(text)

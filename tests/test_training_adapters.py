@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from emts.networks.muzero import MuZeroNet, NetworkConfig
+from emts.observation import Observation, batched
 from emts.search import SearchSettings, masked_softmax
 from emts.training.adapters import DISCRETE_LEVELS, RootParams, root_prior, sample_mixture
 from emts.training.algorithms import make_adapter
@@ -63,7 +64,7 @@ def test_emts_root_children_sources_prior_and_expert_density(space):
     obs = torch.zeros(64, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
-        kids = adapter.root_children(net, out, obs, torch.zeros(64), 20, torch.Generator().manual_seed(0), np.random.default_rng(0), params)
+        kids = adapter.root_children(net, out, Observation(obs, torch.zeros(64)), 20, torch.Generator().manual_seed(0), np.random.default_rng(0), params)
         z = torch.from_numpy(kids.actions)
         log_f = net.policy_log_prob(out.policy, z).double().numpy()
         log_e = experts.log_density(z, experts.latents(obs)).double().numpy()
@@ -79,7 +80,7 @@ def test_emts_root_children_sources_prior_and_expert_density(space):
     np.testing.assert_allclose(kids.expert_latents[0], [[0.5, 0, 0], [-0.5, 0.5, 0]])
     for alpha, want in ((0.0, False), (1.0, True)):
         with torch.inference_mode():
-            k2 = adapter.root_children(net, out, obs, torch.zeros(64), 20, torch.Generator(), np.random.default_rng(1), params._replace(alpha=alpha))
+            k2 = adapter.root_children(net, out, Observation(obs, torch.zeros(64)), 20, torch.Generator(), np.random.default_rng(1), params._replace(alpha=alpha))
         assert ((k2.source[:, 2:] >= 0).all() if want else (k2.source[:, 2:] == -1).all())
 
 
@@ -136,7 +137,7 @@ def test_expert_boost_ranks_the_expert_latent_first_only_in_pre_squash_space(spa
     obs = torch.zeros(32, 1, 8, 8, dtype=torch.uint8)
     with torch.inference_mode():
         out = net.initial_inference(obs)
-        kids = adapter.root_children(net, out, obs, torch.zeros(32), 20, torch.Generator().manual_seed(0),
+        kids = adapter.root_children(net, out, Observation(obs, torch.zeros(32)), 20, torch.Generator().manual_seed(0),
                                      np.random.default_rng(0), params)
     top = kids.actions[np.arange(32), np.argmax(kids.prior_logits, 1)]  # [32, d]
     nearest = np.linalg.norm(top[:, None] - kids.expert_latents, axis=-1).min(-1)  # [32]
@@ -203,7 +204,7 @@ def test_actor_plans_decoded_skills_and_priors_reach_the_search():
 
     adapter, net, experts, params = _emts(alpha=1.0, gamma=1.0)
     actor = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
-    plan = actor.plan(np.zeros((3, 1, 8, 8), np.uint8), np.array([0.0, 5.0, 9.0]), ActParams(params, 0.0, False))
+    plan = actor.plan(batched(np.zeros((3, 1, 8, 8), np.uint8), [0.0, 5.0, 9.0]), ActParams(params, 0.0, False))
     assert plan.env_actions.shape == (3, 10, 2)
     assert plan.visits.sum(1).tolist() == [30, 30, 30]
     np.testing.assert_allclose(plan.env_actions[:, :, 0], np.repeat(plan.action[:, :1], 10, 1), rtol=1e-6)
@@ -252,14 +253,14 @@ def test_primitive_children_fill_the_last_root_slots(m):
     obs, speeds = torch.zeros(2, 1, 8, 8, dtype=torch.uint8), torch.tensor([3.0, 8.0])
     with torch.inference_mode():
         out = net.initial_inference(obs)
-        kids = adapter.root_children(net, out, obs, speeds, 8, torch.Generator().manual_seed(0),
+        kids = adapter.root_children(net, out, Observation(obs, speeds), 8, torch.Generator().manual_seed(0),
                                      np.random.default_rng(0), params)
     np.testing.assert_array_equal(kids.source[:, -m:], -2)
     np.testing.assert_allclose(kids.actions[:, -m:], adapter.primitives().latents(speeds.numpy())[:, :m])
     assert (kids.source[:, :-m] != -2).all() and np.isfinite(kids.prior_logits).all()
     # with a reserved share the primitives hold exactly that mass, the others keep their ratios
     with torch.inference_mode():
-        shared = adapter.root_children(net, out, obs, speeds, 8, torch.Generator().manual_seed(0),
+        shared = adapter.root_children(net, out, Observation(obs, speeds), 8, torch.Generator().manual_seed(0),
                                        np.random.default_rng(0), params._replace(primitive_prior_share=0.25))
     np.testing.assert_array_equal(shared.actions, kids.actions)
     p, q = (np.exp(x - x.max(1, keepdims=True)) for x in (shared.prior_logits, kids.prior_logits))
@@ -277,13 +278,13 @@ def test_a_stopped_car_gets_no_braking_primitives():
     params = params._replace(primitive_children=4, primitive_prior_share=0.4, primitive_stop_speed=1.0)
     obs, speeds = torch.zeros(3, 1, 8, 8, dtype=torch.uint8), torch.tensor([0.3, 0.999, 8.0])
     with torch.inference_mode():
-        kids = adapter.root_children(net, net.initial_inference(obs), obs, speeds, 8, torch.Generator().manual_seed(0),
+        kids = adapter.root_children(net, net.initial_inference(obs), Observation(obs, speeds), 8, torch.Generator().manual_seed(0),
                                      np.random.default_rng(0), params)
     # slots 4-7: hard brake (-0.8), hold (0), brake (-0.4), accelerate (0.5)
     np.testing.assert_array_equal(kids.valid[:, 4:], [[False, True, False, True]] * 2 + [[True] * 4])
     assert kids.valid[:, :4].all()
     actor = Actor(net, adapter, SearchSettings(num_simulations=40, num_samples=8, root_exploration_fraction=0.0))
-    plan = actor.plan(obs.numpy(), speeds.numpy(), ActParams(params, 1.0, False))
+    plan = actor.plan(batched(obs.numpy(), speeds.numpy()), ActParams(params, 1.0, False))
     assert (plan.visits[~kids.valid] == 0).all() and not plan.valid[:2, [4, 6]].any() and plan.valid[2].all()
     assert plan.visits.sum(1).tolist() == [40, 40, 40]
 
@@ -312,11 +313,11 @@ def test_actor_executes_random_children_only_when_asked():
     adapter, net, _, params = _emts(alpha=1.0, gamma=1.0)
     obs, speeds = np.zeros((64, 1, 8, 8), np.uint8), np.full(64, 5.0)
     greedy = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
-    plan = greedy.plan(obs, speeds, ActParams(params, 0.0, False))
+    plan = greedy.plan(batched(obs, speeds), ActParams(params, 0.0, False))
     most = plan.visits.argmax(1)
     assert (plan.child_index == most).mean() > 0.9  # greedy (ties aside) picks the most visited
     explorer = Actor(net, adapter, SearchSettings(num_simulations=30, num_samples=8, root_exploration_fraction=0.0))
-    plan = explorer.plan(obs, speeds, ActParams(params, 0.0, False, random_child=1.0))
+    plan = explorer.plan(batched(obs, speeds), ActParams(params, 0.0, False, random_child=1.0))
     assert (plan.child_index != plan.visits.argmax(1)).mean() > 0.5  # 7 of 8 draws miss the favourite
     np.testing.assert_array_equal(plan.action, plan.children[np.arange(64), plan.child_index])
 
@@ -340,7 +341,7 @@ def test_policy_loss_and_unroll_loss_hand_checks():
     ({"time_left": -0.1, "route_completion": 1.3}, [0.0, 0.0]),  # clipped to [0, 1]
 ])
 def test_progress_features_from_env_info(info, expected):
-    from emts.training.actor import progress_of
+    from emts.observation import progress_of
 
     out = progress_of(info)
     assert out.dtype == np.float32 and out.shape == (2,)

@@ -68,7 +68,7 @@ def test_children_come_from_policy_and_bc_heads_with_uniform_prior():
     gen = torch.Generator().manual_seed(0)
     with torch.inference_mode():
         out = net.initial_inference(torch.zeros(2, 1, 8, 8, dtype=torch.uint8))
-        kids = ad.root_children(net, out, None, None, 8, gen, np.random.default_rng(0), RootParams())
+        kids = ad.root_children(net, out, None, 8, gen, np.random.default_rng(0), RootParams())
         assert kids.actions.shape == (2, 8, 2) and np.all(kids.prior_logits == 0) and np.all(np.abs(kids.actions) < 1)
         rec = net.recurrent_inference(out.state, torch.zeros(2, 2))
         acts, logits, valid = ad.expand(net, rec, 8, gen)

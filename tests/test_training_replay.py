@@ -9,14 +9,16 @@ from emts.errors import UserError
 from emts.training.replay import ReplayBuffer, ReplaySpec, ReplayStore, Trajectory, load_trajectories
 
 SPEC = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3)
-SPEC_SPEED = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3, speed=True)
+SPEC_SPEED = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, num_experts=3, latent_dim=3, inputs=("speed",))
 
 
 def test_speed_field_is_optional_and_old_specs_read_without_it():
     assert "speed" in SPEC_SPEED.fields and "speed" not in SPEC.fields
     assert ReplayBuffer(SPEC_SPEED, 4).bytes_per_decision() == ReplayBuffer(SPEC, 4).bytes_per_decision() + 4
-    old = {k: v for k, v in SPEC.to_json().items() if k != "speed"}  # a session-3 replay's spec
+    old = {k: v for k, v in SPEC.to_json().items() if k != "inputs"}  # a replay written before speed was stored
     assert ReplaySpec.from_json(old) == SPEC
+    flagged = {**old, "speed": True, "progress": False}  # a replay that named its inputs with flags
+    assert ReplaySpec.from_json(flagged) == SPEC_SPEED
     assert ReplaySpec.from_json(SPEC_SPEED.to_json()) == SPEC_SPEED
 
 
@@ -109,3 +111,37 @@ def test_bytes_per_decision_and_corrupt_file(tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(UserError, match="corrupt"):
         load_trajectories(bad)
+
+
+def test_observation_inputs_travel_through_the_replay_only_when_the_network_reads_them():
+    from emts import observation as ob
+    from emts.networks.muzero import NetworkConfig
+
+    info = {"speed_mps": 4.5, "time_left": 0.25, "route_completion": 0.6}
+    o = ob.from_env(np.full((5, 84, 84), 7, np.uint8), info)
+    np.testing.assert_allclose(o.progress, [0.25, 0.4])
+    inputs = ob.stored_inputs(NetworkConfig(speed_input=True))
+    assert inputs == ("speed",)
+    spec = ReplaySpec(obs_shape=(5, 84, 84), action_width=3, num_children=20, inputs=inputs)
+    rec = ob.to_replay(o, spec.inputs)
+    assert set(rec) == {"obs", "speed"}
+    data = {k: np.stack([v, v]) for k, v in rec.items()}
+    back = ob.from_replay(data, np.array([1]))
+    assert back.image.shape == (1, 5, 84, 84) and back.speed[0] == np.float32(4.5) and back.progress is None
+    batch = ob.stack([o, o])
+    assert batch.image.shape == (2, 5, 84, 84) and batch.progress.shape == (2, 2)
+    assert ob.concat([batch, back]).progress is None and ob.concat([batch, batch]).speed.shape == (4,)
+
+
+def test_episode_tally_counts_steps_return_speed_and_standing_decisions():
+    from emts.episode import EpisodeTally
+
+    t = EpisodeTally.start(5, {"speed_mps": 0.0, "task": "lane", "route_length_m": 80.0})
+    for reward, kmh, n in ((1.0, 0.0, 10), (2.0, 1.0, 10), (-1.0, 30.0, 5)):
+        t.decide()
+        t.add(reward, {"speed_kmh": kmh}, n)
+    r = t.result({"success": True, "route_completion": 1.0, "task": "lane"})
+    assert (r.seed, r.task, r.steps, r.decisions, r.episode_return) == (5, "lane", 25, 3, 2.0)
+    assert r.stopped_decisions == 2  # decisions 2 and 3 started below 2 km/h; the first never counts
+    assert r.mean_speed_kmh == (0 * 10 + 1 * 10 + 30 * 5) / 25 and r.success and not r.worker_failure
+    assert r.route_length_m == 80.0

@@ -406,8 +406,8 @@ def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs
     from emts.training.selfplay import LocalEnvPool
 
     class ConstantActor:
-        def plan(self, obs, speeds, params, progress=None):
-            return SimpleNamespace(env_actions=np.zeros((len(obs), 2)))
+        def plan(self, obs, params):
+            return SimpleNamespace(env_actions=np.zeros((len(obs.image), 2)))
 
     pool = LocalEnvPool([lambda: CountingEnv(length=3) for _ in range(n_envs)])
     seeds = list(range(100, 100 + n_seeds))

@@ -67,20 +67,21 @@ def test_batched_targets_equal_reference_and_mask_past_the_end(terminal, boot):
     np.testing.assert_array_equal(b.reward_mask[2], [1.0, float(terminal)])
     np.testing.assert_array_equal(b.value_mask[2], [1.0, float(terminal), float(terminal)])
     np.testing.assert_array_equal(b.actions[2, :, 0], [3, 3])  # the last real action repeated
-    assert b.obs[0, 0, 0, 0] == 0 and b.obs[2, 0, 0, 0] == 3
+    assert b.obs.image[0, 0, 0, 0] == 0 and b.obs.image[2, 0, 0, 0] == 3
 
 
 def test_unroll_batch_carries_the_speed_at_its_start_only_when_stored():
-    spec = ReplaySpec(obs_shape=(1, 2, 2), action_width=1, num_children=K, speed=True)
+    spec = ReplaySpec(obs_shape=(1, 2, 2), action_width=1, num_children=K, inputs=("speed",))
     buf = ReplayBuffer(spec, 16)
     t = _traj([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], spec=spec)
     t.data["speed"][:] = [4.0, 5.5, 7.0]
     buf.add(t)
     b = make_unroll_batch(buf, np.array([0, 2, 1]), unroll=2, discount=0.9, td_steps=2)
-    np.testing.assert_array_equal(b.speed, [4.0, 7.0, 5.5])
+    np.testing.assert_array_equal(b.obs.speed, [4.0, 7.0, 5.5])
+    assert b.obs.progress is None
     plain = ReplayBuffer(_spec(experts=False), 16)
     plain.add(_traj([1.0], [0.0], spec=_spec(experts=False)))
-    assert make_unroll_batch(plain, np.array([0]), unroll=2, discount=0.9, td_steps=2).speed is None
+    assert make_unroll_batch(plain, np.array([0]), unroll=2, discount=0.9, td_steps=2).obs.speed is None
 
 
 def test_posterior_target_hand_computed_through_the_unroll_path():

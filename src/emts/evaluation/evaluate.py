@@ -4,31 +4,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from emts.envs.config import EnvConfig
 from emts.envs.skill import execute_skill
-
-
-class EpisodeResult(NamedTuple):
-    seed: int
-    task: str
-    success: bool
-    route_completion: float
-    crash: bool
-    out_of_road: bool
-    timeout: bool
-    episode_return: float
-    steps: int
-    decisions: int
-    mean_speed_kmh: float
-    route_length_m: float = 0.0  # the route's length (what the time limit is computed from)
-    stopped_decisions: int = 0  # decisions taken while standing (< STOPPED_KMH), the first one excluded
-
-
-STOPPED_KMH = 2.0  # below this the car counts as standing
+from emts.episode import STOPPED_KMH, EpisodeResult, EpisodeTally  # noqa: F401 (also imported from here)
 
 
 def run_episode(env, agent, seed: int, on_decision=None) -> EpisodeResult:
@@ -36,17 +18,11 @@ def run_episode(env, agent, seed: int, on_decision=None) -> EpisodeResult:
 
     ``on_decision(env, action)``, if given, is called before each action is executed (emts trace)."""
     obs, info = env.reset(seed=seed)
-    route_length_m = float(info.get("route_length_m", 0.0))
     agent.reset(env, seed)
-    steps = decisions = 0
-    ret = 0.0
-    speed_sum = 0.0
-    stopped = 0
-    speed_kmh = 3.6 * float(info.get("speed_mps", 0.0))
+    tally = EpisodeTally.start(seed, info)
     while True:
         a = np.asarray(agent.act(obs, env))
-        decisions += 1
-        stopped += int(decisions > 1 and speed_kmh < STOPPED_KMH)
+        tally.decide()
         if on_decision is not None:
             on_decision(env, a)
         if a.ndim == 2:
@@ -55,15 +31,9 @@ def run_episode(env, agent, seed: int, on_decision=None) -> EpisodeResult:
         else:
             obs, r, term, trunc, info = env.step(a)
             n = 1
-        steps += n
-        ret += r
-        speed_sum += info["speed_kmh"] * n
-        speed_kmh = float(info["speed_kmh"])
+        tally.add(r, info, n)
         if term or trunc:
-            break
-    return EpisodeResult(seed, info["task"], info["success"], info["route_completion"], info["crash"],
-                         info["out_of_road"], info["timeout"], ret, steps, decisions, speed_sum / max(steps, 1),
-                         route_length_m, stopped)
+            return tally.result(info)
 
 
 _WORKER_AGENTS: dict[tuple, Any] = {}

@@ -39,6 +39,7 @@ from emts.config import from_dict, param, to_dict
 from emts.errors import UserError
 from emts.networks import distributions as D
 from emts.networks.support import EPS, support_vector
+from emts.observation import Observation
 
 CHECKPOINT_KIND = "muzero_net"
 CHECKPOINT_FORMAT = 1
@@ -129,6 +130,19 @@ SPEED_FEATURES = 2  # [v/10, (v/10)^2] with speed_input
 PROGRESS_FEATURES = 2  # [time left / time limit, route left] with progress_input
 
 
+def _speed_features(v: Tensor) -> Tensor:
+    u = v.reshape(-1, 1) * (1.0 / 10.0)
+    return torch.cat((u, u * u), 1)
+
+
+# The representation's inputs besides the image (emts.observation.Observation fields), in the
+# order they join the conv features: (config flag, field, number of features, features [B, F]).
+EXTRA_INPUTS = (
+    ("speed_input", "speed", SPEED_FEATURES, _speed_features),
+    ("progress_input", "progress", PROGRESS_FEATURES, lambda p: p.reshape(-1, PROGRESS_FEATURES)),
+)
+
+
 def scale_gradient(x: Tensor, scale: float) -> Tensor:
     """Identity forward, gradient multiplied by ``scale`` (MuZero scales dynamics gradients by 0.5)."""
     return x * scale + x.detach() * (1.0 - scale)
@@ -172,8 +186,7 @@ class MuZeroNet(nn.Module):
         # batch 64 (measured; the outputs agree to float rounding). Checkpoints store contiguous copies.
         self.repr_conv.to(memory_format=torch.channels_last)
         lh, lw = cfg.latent_hw
-        self.repr_fc = nn.Linear(c * lh * lw + (SPEED_FEATURES if cfg.speed_input else 0)
-                                 + (PROGRESS_FEATURES if cfg.progress_input else 0), s)
+        self.repr_fc = nn.Linear(c * lh * lw + sum(n for flag, _, n, _ in EXTRA_INPUTS if getattr(cfg, flag)), s)
 
         # dynamics: block 0 takes the action
         if self._discrete:
@@ -260,27 +273,29 @@ class MuZeroNet(nn.Module):
             return (s - lo) / (hi - lo).clamp_(min=1e-5)
         return F.layer_norm(s, (s.shape[1],))
 
-    def represent(self, obs: Tensor, speed: Tensor | None = None, progress: Tensor | None = None) -> Tensor:
-        """h: observation [B, C*stack, H, W] (uint8 in [0, 255], or float in [0, 1]) and, with
-        ``speed_input``, the ego speed [B] in m/s, with ``progress_input``, progress [B, 2]
-        ([time left fraction, route left fraction]) -> state [B, S] (unused inputs are ignored)."""
+    def represent(self, observation: Observation | Tensor, speed: Tensor | None = None,
+                  progress: Tensor | None = None) -> Tensor:
+        """h: an :class:`~emts.observation.Observation` (image [B, C*stack, H, W] uint8 in [0, 255]
+        or float in [0, 1]; with ``speed_input`` the ego speed [B] in m/s, with ``progress_input``
+        progress [B, 2]), or its image alone with ``speed`` / ``progress`` -> state [B, S]
+        (inputs the network does not read are ignored)."""
+        if not isinstance(observation, Observation):
+            observation = Observation(observation, speed, progress)
+        obs = observation.image
         cfg = self.config
         if obs.dim() != 4 or tuple(obs.shape[1:]) != (cfg.in_channels, cfg.obs_height, cfg.obs_width):
             raise ValueError(f"observation must be [B, {cfg.in_channels}, {cfg.obs_height}, {cfg.obs_width}] "
                              f"(channels-first, {cfg.frame_stack} stacked frame(s)), got {tuple(obs.shape)}")
         dtype = self.repr_fc.weight.dtype
         x = obs.to(dtype).mul_(1.0 / 255.0) if obs.dtype == torch.uint8 else obs.to(dtype)
-        x = self.repr_conv(x).flatten(1)
-        if cfg.speed_input:
-            if speed is None:
-                raise ValueError("this network takes the ego speed (speed_input): pass speed [B] in m/s")
-            v = torch.as_tensor(speed, dtype=dtype).reshape(-1, 1) * (1.0 / 10.0)
-            x = torch.cat((x, v, v * v), 1)
-        if cfg.progress_input:
-            if progress is None:
-                raise ValueError("this network takes the episode progress (progress_input): pass progress [B, 2] "
-                                 "= [time left fraction, route left fraction]")
-            x = torch.cat((x, torch.as_tensor(progress, dtype=dtype).reshape(-1, PROGRESS_FEATURES)), 1)
+        parts = [self.repr_conv(x).flatten(1)]
+        for flag, name, _, features in EXTRA_INPUTS:
+            if getattr(cfg, flag):
+                value = getattr(observation, name)
+                if value is None:
+                    raise ValueError(f"this network takes the observation's {name} ({flag}): pass it in the Observation")
+                parts.append(features(torch.as_tensor(value, dtype=dtype)))
+        x = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
         return self._normalise(F.linear(x, self.repr_fc.weight, self.repr_fc.bias))
 
     def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
@@ -321,9 +336,10 @@ class MuZeroNet(nn.Module):
         return d * (d.abs() + self._c_two)
 
     # -- public inference ------------------------------------------------------------------------
-    def initial_inference(self, obs: Tensor, speed: Tensor | None = None, progress: Tensor | None = None) -> NetOutput:
-        """Root: obs uint8 [B, C*stack, H, W] (+ speed [B] m/s with ``speed_input``, + progress [B, 2]
-        with ``progress_input``) -> NetOutput with reward 0 and reward_logits None."""
+    def initial_inference(self, obs: Observation | Tensor, speed: Tensor | None = None,
+                          progress: Tensor | None = None) -> NetOutput:
+        """Root: an Observation (or its image [B, C*stack, H, W] uint8 with ``speed`` / ``progress``;
+        see :meth:`represent`) -> NetOutput with reward 0 and reward_logits None."""
         state = self.represent(obs, speed, progress)
         vr, pol, bc = self._split(self._heads(state))
         v_logits = vr[:, :self._nv]

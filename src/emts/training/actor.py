@@ -1,6 +1,7 @@
 """Batched acting: one search over B roots, one decision per env.
 
-``Actor.plan(obs [B, C, H, W] uint8, speeds [B] m/s, params, progress [B, 2]) -> Plan``:
+``Actor.plan(obs: Observation [B], params) -> Plan`` (:class:`emts.observation.Observation`:
+image, speed, progress of B decisions):
 
 1. ``initial_inference`` on the B observations (one network call);
 2. root children and prior from the action adapter (EMTS: K samples from
@@ -16,24 +17,15 @@
 
 from __future__ import annotations
 
-from typing import Mapping, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from emts.networks.muzero import MuZeroNet
+from emts.observation import Observation, batched, progress_of, to_torch  # noqa: F401 (progress_of: also imported from here)
 from emts.search import RecurrentOutput, RootOutput, SearchSettings, search, select_action
 from emts.training.adapters import ActionAdapter, RootParams
-
-
-def progress_of(info: Mapping) -> np.ndarray:
-    """``[time left / time limit, route left]`` (float32 [2], both in [0, 1]) from an env info
-    dict: the ``progress_input`` of a network. Why: the time limit ends an episode as a failure,
-    and a value that cannot see the clock cannot tell standing still early from standing still
-    with the limit a few seconds away (Pardo et al. 2018, "Time limits in RL")."""
-    time_left = float(np.clip(info.get("time_left", 1.0), 0.0, 1.0))
-    route_left = 1.0 - float(np.clip(info.get("route_completion", 0.0), 0.0, 1.0))
-    return np.array([time_left, route_left], np.float32)
 
 
 class ActParams(NamedTuple):
@@ -84,9 +76,14 @@ class Actor:
         # the model predicts no episode end (MuZero): continuation 1; absorbing states are learned as value 0
         return RecurrentOutput(out.reward.numpy(), ones, logits, out.value.numpy(), actions, valid), out.state.numpy()
 
-    def plan(self, obs: np.ndarray, speeds: np.ndarray, params: ActParams = ActParams(),
-             progress: np.ndarray | None = None) -> Plan:
-        """B decisions; ``progress [B, 2]`` (:func:`progress_of`) is needed by ``progress_input`` networks."""
+    def plan(self, obs: Observation, params: ActParams = ActParams(), *legacy) -> Plan:
+        """B decisions from B observations (numpy; the speed is always needed: skills decode at it).
+
+        The earlier form ``plan(image [B, C, H, W], speeds [B], params, progress [B, 2] | None)``
+        is still accepted for callers outside the package."""
+        if not isinstance(obs, Observation):
+            speeds, params, progress = params, (legacy[0] if legacy else ActParams()), (legacy[1] if len(legacy) > 1 else None)
+            obs = batched(obs, speeds, progress)
         settings = self.settings
         if not params.noise and settings.root_exploration_fraction > 0.0:
             import dataclasses
@@ -95,11 +92,9 @@ class Actor:
         was_training = self.net.training
         self.net.eval()
         with torch.inference_mode():
-            obs_t = torch.from_numpy(np.ascontiguousarray(obs))
-            speeds_t = torch.as_tensor(np.asarray(speeds, dtype=np.float32))
-            prog_t = None if progress is None else torch.as_tensor(np.asarray(progress, dtype=np.float32))
-            out = self.net.initial_inference(obs_t, speeds_t, prog_t)
-            kids = self.adapter.root_children(self.net, out, obs_t, speeds_t, self.k, self.gen, self.rng, params.root)
+            obs_t = to_torch(obs)
+            out = self.net.initial_inference(obs_t)
+            kids = self.adapter.root_children(self.net, out, obs_t, self.k, self.gen, self.rng, params.root)
             root = RootOutput(prior_logits=kids.prior_logits, value=out.value.numpy(), embedding=out.state.numpy(),
                               actions=kids.actions, valid=kids.valid)
             res = search(root, self._recurrent_fn, settings, self.rng)
@@ -107,7 +102,7 @@ class Actor:
             if params.random_child > 0.0:
                 idx = explore_children(idx, res.root_valid, params.random_child, self.rng)
             chosen = res.children_actions[np.arange(len(idx)), idx]
-            env_actions = self.adapter.env_actions(chosen, np.asarray(speeds, dtype=np.float64))
+            env_actions = self.adapter.env_actions(chosen, np.asarray(obs.speed, dtype=np.float64))
         if was_training:
             self.net.train()
         return Plan(env_actions=env_actions, action=chosen.astype(np.float32), child_index=idx,
@@ -115,13 +110,10 @@ class Actor:
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
                     log_p_me=kids.log_p_me, expert_latents=kids.expert_latents, root_q=res.root_q)
 
-    def value_of(self, obs: np.ndarray, speeds: np.ndarray | None = None, progress: np.ndarray | None = None) -> np.ndarray:
-        """The network's value [B] of observations [B, C, H, W] at speeds [B] m/s and progress
-        [B, 2] (bootstrap of cut episodes)."""
+    def value_of(self, obs: Observation) -> np.ndarray:
+        """The network's value [B] of B observations (bootstrap of cut episodes)."""
         with torch.inference_mode():
-            sp = None if speeds is None else torch.as_tensor(np.asarray(speeds, dtype=np.float32))
-            pr = None if progress is None else torch.as_tensor(np.asarray(progress, dtype=np.float32))
-            return self.net.initial_inference(torch.from_numpy(np.ascontiguousarray(obs)), sp, pr).value.numpy().copy()
+            return self.net.initial_inference(to_torch(obs)).value.numpy().copy()
 
 
 def explore_children(idx: np.ndarray, valid: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:

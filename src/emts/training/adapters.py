@@ -34,6 +34,7 @@ from torch import Tensor
 
 from emts.networks.distributions import safe_atanh, tanh_log_det
 from emts.networks.muzero import MuZeroNet, NetOutput, NetworkConfig
+from emts.observation import Observation
 from emts.search import emts_root, fused_expert_log_density, sampled_muzero_prior
 from emts.search.emts_root import RootParams, reserve_prior_mass, root_prior  # noqa: F401 (the adapters' API)
 from emts.training.primitives import TARGET_THROTTLES, PrimitiveLatents
@@ -66,9 +67,9 @@ class ActionAdapter:
     def num_children(self, k: int) -> int:
         return k
 
-    def root_children(self, net: MuZeroNet, out: NetOutput, obs: Tensor, speeds: Tensor, k: int, gen: torch.Generator,
+    def root_children(self, net: MuZeroNet, out: NetOutput, obs: Observation, k: int, gen: torch.Generator,
                       rng: np.random.Generator, params: RootParams) -> RootChildren:
-        """The K children of the B roots (obs [B, C, H, W] uint8, speeds [B] m/s)."""
+        """The K children of the B roots (``obs``: their observations as tensors)."""
         actions, logits, valid = self.expand(net, out, k, gen)
         return RootChildren(actions, logits, valid)
 
@@ -136,11 +137,12 @@ class LatentSkillAdapter(_ContinuousAdapter):
     def network_config(self, base: NetworkConfig) -> NetworkConfig:
         return dataclasses.replace(base, action_kind="continuous", action_dim=self.action_width, squash=True)
 
-    def root_children(self, net, out, obs, speeds, k, gen, rng, params):
+    def root_children(self, net, out, obs, k, gen, rng, params):
         """K samples from ``alpha mean_n pi_n + (1 - alpha) f``, optionally M primitives in the
         last slots, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
         here the network and the experts draw the samples and give the densities)."""
-        latents = self.experts.latents(obs, speeds)  # [B, N, d]
+        speeds = obs.speed  # [B] m/s
+        latents = self.experts.latents(obs.image, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
         prims = self.primitives(params.primitive_throttles).latents(speeds.numpy()) if params.primitive_children else None

@@ -45,9 +45,9 @@ def current_speed(env) -> float:
 
 
 def current_progress(env) -> np.ndarray:
-    """``[time left, route left]`` (:func:`emts.training.actor.progress_of`) of an env (or a
+    """``[time left, route left]`` (:func:`emts.observation.progress_of`) of an env (or a
     Gymnasium wrapper of one) with ``progress_info()``: DrivingEnv, the toy env."""
-    from emts.training.actor import progress_of
+    from emts.observation import progress_of
 
     fn = getattr(env, "progress_info", None) or getattr(getattr(env, "unwrapped", None), "progress_info", None)
     if fn is None:
@@ -76,8 +76,10 @@ class TrainedAgent:
         if self.obs_shape and tuple(np.shape(obs)) != self.obs_shape:
             raise UserError(f"agent {self.name} was trained on {self.scenario} with observations {list(self.obs_shape)}; "
                             f"this env gives {list(np.shape(obs))}")
+        from emts.observation import batched
+
         progress = current_progress(env)[None] if self.actor.net.config.progress_input else None
-        plan = self.actor.plan(np.asarray(obs)[None], np.array([current_speed(env)]), self.params, progress)
+        plan = self.actor.plan(batched(np.asarray(obs)[None], [current_speed(env)], progress), self.params)
         return plan.env_actions[0]
 
 

@@ -42,15 +42,18 @@ def bench_plan(cfg, batch: int, repeats: int = 50, warmup: int = 5, checkpoint: 
     speeds = rng.uniform(0.0, 10.0, size=batch)
     progress = rng.uniform(0.0, 1.0, size=(batch, 2)).astype(np.float32)
     params = ActParams(root=build.root_params(cfg, 0), temperature=1.0, noise=cfg.search.exploration_fraction > 0)
+    from emts.observation import batched
+
+    obs = batched(obs, speeds, progress)
     for _ in range(warmup):
-        actor.plan(obs, speeds, params, progress)
+        actor.plan(obs, params)
     # best of `rounds` medians: robust to other processes on a shared machine (as networks.bench)
     best, times = float("inf"), []
     for _ in range(rounds):
         ts = []
         for _ in range(repeats):
             t = time.perf_counter()
-            actor.plan(obs, speeds, params, progress)
+            actor.plan(obs, params)
             ts.append(time.perf_counter() - t)
         if np.median(ts) < best:
             best, times = float(np.median(ts)), ts

@@ -9,6 +9,7 @@ from typing import Any, Callable, NamedTuple
 from emts.config import from_dict, to_dict
 from emts.errors import UserError
 from emts.networks.muzero import MuZeroNet, NetworkConfig
+from emts.observation import stored_inputs
 from emts.training.adapters import ActionAdapter, RootParams
 from emts.training.algorithms import algorithm_of
 from emts.training.config import TrainConfig
@@ -82,8 +83,7 @@ def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
     n_exp = int(parts.experts.num_experts) if parts.experts is not None else 0
     d = int(parts.experts.latent_dim) if parts.experts is not None else 0
     net = parts.network_config
-    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, bool(net.speed_input),
-                      bool(net.progress_input))
+    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, stored_inputs(net))
 
 
 def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:

@@ -112,3 +112,70 @@ def read_training_checkpoint(path: Path) -> tuple[dict, dict[str, torch.Tensor],
         raise UserError(f"checkpoint state {path / 'state.json'} is missing or corrupt") from None
     tensors, meta = load_checkpoint(path / "trainer.safetensors", kind=TRAINER_KIND)
     return state, tensors, meta
+
+
+# -- a run's whole training state -------------------------------------------------------------------
+STATE_FORMAT = 1
+
+
+class RunRandomness:
+    """Every random stream of a run, so a resumed run draws what the uninterrupted one would:
+    the self-play and evaluation actors' torch and numpy generators, the learner's torch
+    generator, the replay sampler and the episode-seed generator (and torch's global state)."""
+
+    def __init__(self, actor, eval_actor, learner, sample_rng, seed_rng):
+        self.actor, self.eval_actor, self.learner = actor, eval_actor, learner
+        self.sample_rng, self.seed_rng = sample_rng, seed_rng
+
+    def numpy_states(self) -> dict:
+        return {"actor": self.actor.rng.bit_generator.state, "eval_actor": self.eval_actor.rng.bit_generator.state,
+                "sample": self.sample_rng.bit_generator.state, "seeds": self.seed_rng.bit_generator.state}
+
+    def torch_states(self) -> dict[str, torch.Tensor]:
+        return {"actor": self.actor.gen.get_state(), "eval_actor": self.eval_actor.gen.get_state(),
+                "learner": self.learner.gen.get_state(), "torch_global": torch.get_rng_state()}
+
+    def restore(self, numpy_states: dict, tensors: dict[str, torch.Tensor]) -> None:
+        self.actor.gen.set_state(tensors["rng.actor"])
+        self.eval_actor.gen.set_state(tensors["rng.eval_actor"])
+        self.learner.gen.set_state(tensors["rng.learner"])
+        torch.set_rng_state(tensors["rng.torch_global"])
+        for gen, key in ((self.actor.rng, "actor"), (self.eval_actor.rng, "eval_actor"), (self.sample_rng, "sample"),
+                         (self.seed_rng, "seeds")):
+            gen.bit_generator.state = numpy_states[key]
+
+
+def save_run(run_dir: Path, env_steps: int, state: dict, net, optimizer, randomness: RunRandomness, replay, store,
+             keep: int) -> Path:
+    """One checkpoint of a run: ``state`` (config, counters, schedules, evaluations, components;
+    JSON) plus the replay synced to its chunk files, the RNG states, the network and the
+    optimiser; replay chunks no kept checkpoint names are deleted."""
+    state = {"format": STATE_FORMAT, **state, "replay": store.sync(replay), "rng": randomness.numpy_states()}
+    path = save_training_checkpoint(run_dir, f"ckpt_{env_steps:012d}", net, optimizer, randomness.torch_states(), state,
+                                    keep=keep)
+    live = {ch["file"] for st in kept_checkpoint_states(run_dir) for ch in st.get("replay", {}).get("chunks", [])}
+    for f in (Path(run_dir) / "replay").glob("chunk_*.npz"):
+        if f.name not in live:
+            f.unlink(missing_ok=True)
+    return path
+
+
+def restore_run(ckpt: Path, state: dict, net, network_config, optimizer, randomness: RunRandomness, store,
+                capacity: int):
+    """Load a checkpoint written by :func:`save_run` into the run's parts; returns its replay buffer."""
+    if state.get("format") != STATE_FORMAT:
+        raise UserError(f"checkpoint {ckpt} has state format {state.get('format')!r}, expected {STATE_FORMAT}")
+    from emts.networks.muzero import MuZeroNet
+
+    net.load_state_dict(MuZeroNet.load(ckpt / "model.safetensors", expected=network_config).state_dict())
+    _, tensors, meta = read_training_checkpoint(ckpt)
+    load_optimizer(optimizer, tensors, meta)
+    randomness.restore(state["rng"], tensors)
+    return store.restore(state["replay"], capacity)
+
+
+def drop_interrupted_checkpoints(run_dir: Path, latest: Path) -> None:
+    """A checkpoint directory newer than the one ``latest.json`` names is an interrupted write."""
+    for d in checkpoints_dir(run_dir).glob("ckpt_*"):
+        if d.is_dir() and d.name > latest.name:
+            shutil.rmtree(d, ignore_errors=True)

@@ -3,8 +3,8 @@
 Defaults follow the paper where it gives a value (K=20 samples, 100 simulations, T=10,
 N=3 experts, M=3 components) and the authors' public code elsewhere (REFERENCE §2: discount
 0.9 per skill, td_steps 2, unroll 2, Adam 3e-4, batch 64, policy entropy weight 5e-3).
-Each baseline is this config with another ``algo`` (its action adapter) and the overrides
-in ``configs/<algo>.yaml``.
+Each algorithm brings its preset and, on the driving scenarios, EMTS its working recipe
+(:mod:`emts.training.algorithms`); the toy task its own (:mod:`emts.training.scenarios`).
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ class ExpertConfig:
         choices=("pre_squash", "latent"))
     primitive_children: int = param(0, "the last M root children are straight speed profiles at the current speed "
                                     "(hard brake, hold, brake, accelerate, in that order; M <= 4): in the shipped "
-                                    "skill space the experts and f never propose braking (docs/training.md)",
+                                    "skill space the experts and f never propose braking",
                                     low=0, high=4)
     primitive_throttles: tuple[float, ...] = param(None, "target mean throttle of each primitive child, in the order "
                                                    "they fill the last slots", default_factory=lambda: TARGET_THROTTLES)

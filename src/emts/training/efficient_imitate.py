@@ -29,6 +29,7 @@ from torch import Tensor
 
 from emts.errors import UserError
 from emts.networks.muzero import MuZeroNet, NetworkConfig
+from emts.observation import IMAGE_REPLAY_KEY, Observation, concat
 from emts.training.adapters import ContinuousActionAdapter, RootChildren, _zeros, sample_mixture
 from emts.training.targets import UnrollBatch, _value_targets, make_unroll_batch
 
@@ -68,7 +69,7 @@ class EfficientImitateAdapter(ContinuousActionAdapter):
                                         gen, spec.squash))
         return torch.cat(parts, 1).numpy(), _zeros(policy.shape[0], k), None
 
-    def root_children(self, net, out, obs, speeds, k, gen, rng, params):
+    def root_children(self, net, out, obs, k, gen, rng, params):
         actions, logits, valid = self._children(net, out.policy, out.bc_policy, k, gen)
         return RootChildren(actions, logits, valid)
 
@@ -203,14 +204,16 @@ class Imitation:
         agent = self._agent_batch(replay, replay.sample_positions(n_ag, rng), t)
         expert = self._expert_batch(rng.integers(0, len(self.demos), n_exp), t)
         self.n_agent = n_ag
-        return UnrollBatch(*(None if a is None else np.concatenate([a, b]) for a, b in zip(agent, expert)))
+        obs = concat([agent.obs, expert.obs])
+        rest = (None if a is None else np.concatenate([a, b]) for a, b in zip(agent[1:], expert[1:]))
+        return UnrollBatch(obs, *rest)
 
     def _agent_batch(self, replay, pos: np.ndarray, t) -> UnrollBatch:
         d = replay.data
         pos = np.asarray(pos, np.int64)
         need = _needed(pos, d["traj_end"][pos], t.unroll_steps, t.td_steps, bootstrap=False)
         rew = np.zeros(replay.capacity, np.float32)
-        rew[need], _ = _net_rewards_values(self.net, d["obs"][need], d["action"][need])
+        rew[need], _ = _net_rewards_values(self.net, d[IMAGE_REPLAY_KEY][need], d["action"][need])
         proxy = SimpleNamespace(data={**d, "reward": rew}, capacity=replay.capacity)
         return make_unroll_batch(proxy, pos, t.unroll_steps, t.discount, t.td_steps, "visits")
 
@@ -231,7 +234,7 @@ class Imitation:
         b, a = len(pos), dm.actions.shape[1]
         step = np.minimum(at[:, :j_], (end - 1)[:, None])
         return UnrollBatch(
-            obs=dm.obs[pos], actions=dm.actions[step], rewards=np.zeros((b, j_), np.float32),
+            obs=Observation(dm.obs[pos]), actions=dm.actions[step], rewards=np.zeros((b, j_), np.float32),
             reward_mask=np.zeros((b, j_), np.float32), values=values, value_mask=value_mask,
             children=np.zeros((b, j_ + 1, self.k, a), np.float32), policy=np.zeros((b, j_ + 1, self.k), np.float32),
             policy_mask=np.zeros((b, j_ + 1), np.float32), expert_latents=None, positions=-1 - pos)

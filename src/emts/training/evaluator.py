@@ -6,7 +6,9 @@ from typing import Sequence
 
 import numpy as np
 
-from emts.training.actor import ActParams, Actor, progress_of
+from emts import observation
+from emts.episode import EpisodeResult, EpisodeTally
+from emts.training.actor import ActParams, Actor
 
 
 def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams, episodes: list | None = None) -> dict:
@@ -22,28 +24,23 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
         s = [queue.pop() for _ in indices]
         obs, infos = pool.reset(s, indices)
         for j, i in enumerate(indices):
-            active[i] = {"seed": s[j], "obs": obs[j], "speed": float(infos[j].get("speed_mps", 0.0)),
-                         "progress": progress_of(infos[j]), "ret": 0.0, "steps": 0}
+            active[i] = {"obs": observation.from_env(obs[j], infos[j]), "tally": EpisodeTally.start(s[j], infos[j])}
 
     start(list(range(n_envs)))
     while active:
         idx = sorted(active)
-        plan = actor.plan(np.stack([active[i]["obs"] for i in idx]), np.array([active[i]["speed"] for i in idx]), params,
-                          np.stack([active[i]["progress"] for i in idx]))
+        plan = actor.plan(observation.stack([active[i]["obs"] for i in idx]), params)
         # no auto-reset: finished envs take the next queued seed below
         pool.send_step(idx, plan.env_actions, [None] * len(idx))
         obs, rew, term, trunc, infos = pool.recv_step(idx)
         restart = []
         for j, i in enumerate(idx):
             ep, info = active[i], infos[j]
-            ep["ret"] += float(rew[j])
-            ep["steps"] += int(info.get("skill_steps", 1))
-            ep["obs"], ep["speed"], ep["progress"] = obs[j], float(info.get("speed_mps", 0.0)), progress_of(info)
+            ep["tally"].decide()
+            ep["tally"].add(float(rew[j]), info, int(info.get("skill_steps", 1)))
+            ep["obs"] = observation.from_env(obs[j], info)
             if term[j] or trunc[j]:
-                results.append({"seed": ep["seed"], "return": ep["ret"], "steps": ep["steps"],
-                                "failed": "worker_failure" in info,
-                                **{k: info.get(k, False) for k in ("success", "crash", "out_of_road", "timeout")},
-                                "route_completion": float(info.get("route_completion", 0.0))})
+                results.append(episode_row(ep["tally"].result(info, worker_failure="worker_failure" in info)))
                 del active[i]
                 if len(restart) < len(queue):  # several envs can finish at once with fewer seeds left
                     restart.append(i)
@@ -52,6 +49,12 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
     if episodes is not None:
         episodes.extend(results)
     return summarize(results)
+
+
+def episode_row(r: EpisodeResult) -> dict:
+    """One evaluation episode as its eval_episodes.csv row (metrics.EVAL_EPISODE_FIELDS)."""
+    return {"seed": r.seed, "return": r.episode_return, "steps": r.steps, "failed": r.worker_failure, "success": r.success,
+            "crash": r.crash, "out_of_road": r.out_of_road, "timeout": r.timeout, "route_completion": r.route_completion}
 
 
 def summarize(results: list[dict]) -> dict:

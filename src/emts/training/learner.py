@@ -9,6 +9,7 @@ import torch
 
 from emts.errors import UserError
 from emts.networks.muzero import MuZeroNet
+from emts.observation import to_torch as to_torch_observation
 from emts.training.adapters import ActionAdapter
 from emts.training.config import LearnerConfig
 from emts.training.losses import LossTerm, LossWeights, TorchBatch, unroll_loss
@@ -25,9 +26,9 @@ def to_torch(batch: UnrollBatch) -> TorchBatch:
     def t(x):
         return None if x is None else torch.from_numpy(np.ascontiguousarray(x))
 
-    return TorchBatch(t(batch.obs), t(batch.actions), t(batch.rewards), t(batch.reward_mask), t(batch.values),
-                      t(batch.value_mask), t(batch.children), t(batch.policy), t(batch.policy_mask),
-                      t(batch.expert_latents), t(batch.speed), t(batch.progress))
+    return TorchBatch(to_torch_observation(batch.obs), t(batch.actions), t(batch.rewards), t(batch.reward_mask),
+                      t(batch.values), t(batch.value_mask), t(batch.children), t(batch.policy), t(batch.policy_mask),
+                      t(batch.expert_latents))
 
 
 def loss_weights(cfg: LearnerConfig, expert_aux: float = 0.0) -> LossWeights:

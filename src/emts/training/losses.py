@@ -18,13 +18,14 @@ from torch import Tensor
 
 from emts.networks.muzero import MuZeroNet, NetOutput, scale_gradient
 from emts.networks.support import support_cross_entropy
+from emts.observation import Observation
 from emts.training.adapters import ActionAdapter
 
 
 class TorchBatch(NamedTuple):
     """UnrollBatch as tensors (same fields and shapes)."""
 
-    obs: Tensor  # [B, C, H, W] uint8
+    obs: Observation  # at t: image [B, C, H, W] uint8 (+ the inputs the network reads)
     actions: Tensor  # [B, J, A]
     rewards: Tensor  # [B, J]
     reward_mask: Tensor  # [B, J]
@@ -34,8 +35,6 @@ class TorchBatch(NamedTuple):
     policy: Tensor  # [B, J+1, K]
     policy_mask: Tensor  # [B, J+1]
     expert_latents: Tensor | None  # [B, J+1, N, d]
-    speed: Tensor | None = None  # [B] m/s at t (networks with speed_input)
-    progress: Tensor | None = None  # [B, 2] at t (networks with progress_input)
 
 
 class LossWeights(NamedTuple):
@@ -85,7 +84,7 @@ def expert_aux_loss(policy: Tensor, latents: Tensor, num_components: int, dim: i
 
 def unroll(net: MuZeroNet, adapter: ActionAdapter, batch: TorchBatch, grad_scale: float) -> StepOutputs:
     """initial_inference at t, then J recurrent steps with the stored actions."""
-    out = net.initial_inference(batch.obs, batch.speed, batch.progress)
+    out = net.initial_inference(batch.obs)
     outs = [out]
     state = out.state
     for j in range(batch.actions.shape[1]):

@@ -120,3 +120,62 @@ def plot_learning_curve(eval_csv: Path, png: Path, title: str = "") -> Path | No
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     return png
+
+
+TRAIN_FIELDS = ("env_steps", "decisions", "episodes", "learner_steps", "wall_s", "env_steps_per_s", "replay_decisions",
+                "loss_total", "loss_value", "loss_reward", "loss_policy", "entropy", "train_return", "train_success",
+                "train_completion", "gamma", "alpha", "temperature", "replay_ratio")
+RUN_LOGS = ("train.csv", "eval.csv", "eval_episodes.csv")
+
+
+class RunLogs:
+    """A run's logs: train.csv, eval.csv, eval_episodes.csv, TensorBoard (OUT/tb), the curve PNG
+    and, if asked, a copy of the curve elsewhere (``log.export_curve``)."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool, export_curve: str = "", title: str = ""):
+        self.run_dir = Path(run_dir)
+        self.train = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
+        self.eval = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
+        self.eval_episodes = CsvLog(self.run_dir / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
+        self.tensorboard, self.export_curve, self.title = tensorboard, export_curve, title
+        self.tb: TensorBoard | None = None
+
+    @staticmethod
+    def remove(run_dir: Path) -> None:
+        """Delete a previous start's logs (a run starting from scratch)."""
+        for name in RUN_LOGS:
+            (Path(run_dir) / name).unlink(missing_ok=True)
+
+    def open(self, env_steps: int, evaluated: bool) -> None:
+        """Start a session at ``env_steps``: drop rows the previous session wrote after its last
+        checkpoint (``evaluated``: whether that checkpoint had an evaluation), open TensorBoard."""
+        self.train.truncate_after(env_steps)
+        self.eval.truncate_after(env_steps if evaluated else -1)
+        self.eval_episodes.truncate_after(env_steps if evaluated else -1)
+        self.tb = TensorBoard(self.run_dir / "tb" if self.tensorboard else None, purge_step=env_steps or None)
+
+    def train_row(self, row: dict[str, Any], env_steps: int) -> None:
+        self.train.append(row)
+        self.tb.scalars("train", row, env_steps)
+
+    def eval_row(self, row: dict[str, Any], episodes: list[dict[str, Any]], env_steps: int) -> None:
+        """An evaluation's summary row and its episodes (in seed order); redraws the curve."""
+        self.eval_episodes.extend({"env_steps": env_steps, **ep} for ep in sorted(episodes, key=lambda e: e["seed"]))
+        self.eval.append(row)
+        self.tb.scalars("eval", row, env_steps)
+        self.tb.flush()
+        plot_learning_curve(self.run_dir / "eval.csv", self.run_dir / "curve.png", self.title)
+        if self.export_curve:
+            self._export_curve(Path(self.export_curve))
+
+    def _export_curve(self, prefix: Path) -> None:
+        for src, suffix in ((self.run_dir / "eval.csv", ".csv"), (self.run_dir / "curve.png", ".png")):
+            if src.is_file():
+                with atomic_path(prefix.with_name(prefix.name + suffix)) as tmp:
+                    tmp.write_bytes(src.read_bytes())
+                    tmp.chmod(0o644)  # mkstemp makes 0600 files; these are meant to be shared
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None

@@ -1,7 +1,8 @@
 """Replay of decision-level trajectories (one decision = one skill of T steps, or one step).
 
 A :class:`Trajectory` is one episode (or the part of one that ended by a worker failure):
-per decision the observation *before* it (uint8), the chosen tree action, the summed reward,
+per decision the observation *before* it (the image, uint8, and the inputs the network reads:
+:mod:`emts.observation`), the chosen tree action, the summed reward,
 the search's root value, the K root children with their visit counts and validity, the log
 fused expert density at the children (EMTS posterior target), the expert latents (optional
 auxiliary loss) and the env steps it took; per trajectory whether it ended in a terminal
@@ -24,6 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from emts import observation
 from emts.errors import UserError
 from emts.utils.io import atomic_path
 
@@ -39,14 +41,13 @@ class ReplaySpec:
     num_children: int  # K
     num_experts: int = 0  # N (0 = no expert fields)
     latent_dim: int = 0  # d
-    speed: bool = False  # store the ego speed (m/s) per decision (networks with speed_input)
-    progress: bool = False  # store [time left, route left] per decision (networks with progress_input)
+    inputs: tuple[str, ...] = ()  # optional observation inputs stored (emts.observation.INPUTS: those the network reads)
 
     @property
     def fields(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         k, a = self.num_children, self.action_width
         f = {
-            "obs": (tuple(self.obs_shape), np.dtype(np.uint8)),
+            **observation.replay_fields(self.obs_shape, self.inputs),
             "action": ((a,), np.dtype(np.float32)),
             "reward": ((), np.dtype(np.float32)),
             "root_value": ((), np.dtype(np.float32)),
@@ -55,10 +56,6 @@ class ReplaySpec:
             "valid": ((k,), np.dtype(np.bool_)),
             "steps": ((), np.dtype(np.int16)),
         }
-        if self.speed:
-            f["speed"] = ((), np.dtype(np.float32))
-        if self.progress:
-            f["progress"] = ((2,), np.dtype(np.float32))
         if self.num_experts:
             f["log_p_me"] = ((k,), np.dtype(np.float32))
             f["expert_latents"] = ((self.num_experts, self.latent_dim), np.dtype(np.float32))
@@ -66,13 +63,14 @@ class ReplaySpec:
 
     def to_json(self) -> dict:
         return {"obs_shape": list(self.obs_shape), "action_width": self.action_width, "num_children": self.num_children,
-                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "speed": self.speed,
-                "progress": self.progress}
+                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "inputs": list(self.inputs)}
 
     @classmethod
     def from_json(cls, d: dict) -> "ReplaySpec":
+        # replays written before ``inputs`` name each stored input with a flag
+        inputs = d["inputs"] if "inputs" in d else [n for n in observation.INPUTS if d.get(n, False)]
         return cls(tuple(d["obs_shape"]), int(d["action_width"]), int(d["num_children"]), int(d["num_experts"]),
-                   int(d["latent_dim"]), bool(d.get("speed", False)), bool(d.get("progress", False)))
+                   int(d["latent_dim"]), tuple(inputs))
 
 
 class Trajectory(NamedTuple):

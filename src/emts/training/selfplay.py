@@ -18,8 +18,11 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from emts import observation
 from emts.envs.vector import ProcessVectorEnv
-from emts.training.actor import ActParams, Actor, Plan, progress_of
+from emts.episode import EpisodeResult, EpisodeTally
+from emts.observation import Observation
+from emts.training.actor import ActParams, Actor, Plan
 from emts.training.replay import ReplaySpec, Trajectory
 from emts.training.worker_fns import step_autoreset
 
@@ -90,19 +93,7 @@ def _stack(res: list) -> StepResult:
 # -- episode bookkeeping -----------------------------------------------------------------------
 
 
-class EpisodeStats(NamedTuple):
-    """The outcome of one finished self-play episode."""
-
-    seed: int
-    episode_return: float
-    steps: int
-    decisions: int
-    success: bool
-    route_completion: float
-    crash: bool
-    out_of_road: bool
-    timeout: bool
-    worker_failure: bool
+EpisodeStats = EpisodeResult  # the outcome of one finished self-play episode (emts.episode)
 
 
 @dataclass
@@ -110,22 +101,19 @@ class _Slot:
     """One env's running episode."""
 
     seed: int = 0
-    obs: np.ndarray | None = None
-    speed: float = 0.0
-    progress: np.ndarray = field(default_factory=lambda: progress_of({}))  # [2]: time left, route left
+    obs: Observation | None = None  # unbatched: what the next decision is planned from
     records: list = field(default_factory=list)  # per decision: dict of replay fields
-    ret: float = 0.0
-    steps: int = 0
+    tally: EpisodeTally = field(default_factory=EpisodeTally)
 
 
 class RoundStats(NamedTuple):
     env_steps: int
     decisions: int
-    episodes: list[EpisodeStats]
+    episodes: list[EpisodeResult]
 
 
-def _record(plan: Plan, i: int, obs: np.ndarray, speed: float, progress: np.ndarray, spec: ReplaySpec) -> dict:
-    rec = {"obs": obs, "speed": speed, "progress": progress, "action": plan.action[i], "root_value": plan.root_value[i],
+def _record(plan: Plan, i: int, obs: Observation, spec: ReplaySpec) -> dict:
+    rec = {**observation.to_replay(obs, spec.inputs), "action": plan.action[i], "root_value": plan.root_value[i],
            "children": plan.children[i], "visits": plan.visits[i], "valid": plan.valid[i]}
     if spec.num_experts:
         rec["log_p_me"] = plan.log_p_me[i]
@@ -144,7 +132,7 @@ class Collector:
     """Self-play over an env pool split into groups; see the module docstring."""
 
     def __init__(self, pool, actor: Actor, spec: ReplaySpec, groups: int, seed_fn: Callable[[], int],
-                 on_trajectory: Callable[[Trajectory, EpisodeStats], None], timeout_is_terminal: bool = True):
+                 on_trajectory: Callable[[Trajectory, EpisodeResult], None], timeout_is_terminal: bool = True):
         self.pool = pool
         self.actor = actor
         self.spec = spec
@@ -168,14 +156,12 @@ class Collector:
         seeds = [int(self.seed_fn()) for _ in indices]
         obs, infos = self.pool.reset(seeds, indices)
         for j, i in enumerate(indices):
-            self.slots[i] = _Slot(seed=seeds[j], obs=obs[j], speed=float(infos[j].get("speed_mps", 0.0)),
-                                  progress=progress_of(infos[j]))
+            self.slots[i] = _Slot(seed=seeds[j], obs=observation.from_env(obs[j], infos[j]),
+                                  tally=EpisodeTally.start(seeds[j], infos[j]))
 
     def _plan_and_send(self, g: int, params: ActParams) -> None:
         idx = self.groups[g]
-        obs = np.stack([self.slots[i].obs for i in idx])
-        speeds = np.array([self.slots[i].speed for i in idx])
-        plan = self.actor.plan(obs, speeds, params, np.stack([self.slots[i].progress for i in idx]))
+        plan = self.actor.plan(observation.stack([self.slots[i].obs for i in idx]), params)
         self._plans[g] = plan
         seeds = [int(self.seed_fn()) for _ in idx]
         self._next_seeds.update(zip(idx, seeds))
@@ -193,22 +179,18 @@ class Collector:
             env_steps += n
             failed = "worker_failure" in info
             if not failed:
-                rec = _record(plan, j, slot.obs, slot.speed, slot.progress, self.spec)
+                rec = _record(plan, j, slot.obs, self.spec)
                 rec["reward"], rec["steps"] = float(rew[j]), n
                 slot.records.append(rec)
-                slot.ret += float(rew[j])
-                slot.steps += n
-                slot.obs = obs[j]
-                slot.speed = float(info.get("speed_mps", 0.0))
-                slot.progress = progress_of(info)
+                slot.tally.decide()
+                slot.tally.add(float(rew[j]), info, n)
+                slot.obs = observation.from_env(obs[j], info)
             if failed or term[j] or trunc[j]:
                 ended.append((i, info, bool(term[j]), bool(trunc[j]), failed, float(plan.root_value[j])))
         # a cut episode (not terminal) bootstraps from the network's value of its last observation
         cuts = [e for e in ended if not e[2] and not e[4] and not (self.timeout_is_terminal and e[1].get("timeout"))]
         if cuts:
-            values = self.actor.value_of(np.stack([self.slots[i].obs for i, *_ in cuts]),
-                                         np.array([self.slots[i].speed for i, *_ in cuts]),
-                                         np.stack([self.slots[i].progress for i, *_ in cuts]))
+            values = self.actor.value_of(observation.stack([self.slots[i].obs for i, *_ in cuts]))
             cut_values = {i: float(v) for (i, *_), v in zip(cuts, values)}
         for i, info, te, tr, failed, searched_value in ended:
             slot = self.slots[i]
@@ -219,9 +201,7 @@ class Collector:
                 boot = searched_value
             else:
                 boot = 0.0 if terminal else cut_values.get(i, 0.0)
-            stats = EpisodeStats(slot.seed, slot.ret, slot.steps, len(slot.records), bool(info.get("success", False)),
-                                 float(info.get("route_completion", 0.0)), bool(info.get("crash", False)),
-                                 bool(info.get("out_of_road", False)), bool(info.get("timeout", False)), failed)
+            stats = slot.tally.result(info, worker_failure=failed)
             if slot.records:
                 self.on_trajectory(_trajectory(slot.records, self.spec, terminal, boot), stats)
             episodes.append(stats)
@@ -230,9 +210,9 @@ class Collector:
             if failed or "reset_obs" not in info:
                 failed_slots.append(i)
             else:
-                self.slots[i] = _Slot(seed=self._next_seeds[i], obs=info["reset_obs"],
-                                      speed=float(info["reset_info"].get("speed_mps", 0.0)),
-                                      progress=progress_of(info["reset_info"]))
+                self.slots[i] = _Slot(seed=self._next_seeds[i],
+                                      obs=observation.from_env(info["reset_obs"], info["reset_info"]),
+                                      tally=EpisodeTally.start(self._next_seeds[i], info["reset_info"]))
         if failed_slots:  # a restarted worker is reset here (rare)
             self._reset(failed_slots)
         decisions = len(idx) - sum(1 for e in ended if e[4])

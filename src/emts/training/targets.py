@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from emts.observation import Observation, from_replay
 from emts.search import emts_posterior_target, visit_count_target
 from emts.training.replay import ReplayBuffer
 
@@ -45,7 +46,7 @@ def nstep_value_targets(rewards: np.ndarray, root_values: np.ndarray, terminal: 
 class UnrollBatch(NamedTuple):
     """B unrolls of J steps starting at sampled decisions t (numpy; the learner converts)."""
 
-    obs: np.ndarray  # [B, C, H, W] uint8: observation at t
+    obs: Observation  # observation at t: image [B, C, H, W] uint8 and the inputs the replay stores
     actions: np.ndarray  # [B, J, A] float32: action of decision t+j (the last real one repeated past the end)
     rewards: np.ndarray  # [B, J] float32: reward target of unroll step j
     reward_mask: np.ndarray  # [B, J] float32
@@ -56,8 +57,6 @@ class UnrollBatch(NamedTuple):
     policy_mask: np.ndarray  # [B, J+1] float32
     expert_latents: np.ndarray | None  # [B, J+1, N, d] float32 (EMTS)
     positions: np.ndarray  # [B] int64: flat replay index of t (for debugging / priorities)
-    speed: np.ndarray | None = None  # [B] float32: ego speed (m/s) at t (networks with speed_input)
-    progress: np.ndarray | None = None  # [B, 2] float32: [time left, route left] at t (networks with progress_input)
 
 
 def _value_targets(buf: ReplayBuffer, pos: np.ndarray, end: np.ndarray, terminal: np.ndarray, boot: np.ndarray,
@@ -129,7 +128,7 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
     lp = d["log_p_me"][clipped] if "log_p_me" in d else None
     policy = policy_targets(d["visits"][clipped], d["valid"][clipped], lp, policy_kind, lam, visit_weight)
     return UnrollBatch(
-        obs=d["obs"][pos],
+        obs=from_replay(d, pos),
         actions=d["action"][step],
         rewards=rewards,
         reward_mask=reward_mask,
@@ -140,6 +139,4 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
         policy_mask=inside.astype(np.float32),
         expert_latents=d["expert_latents"][clipped] if "expert_latents" in d else None,
         positions=pos,
-        speed=d["speed"][pos] if "speed" in d else None,
-        progress=d["progress"][pos] if "progress" in d else None,
     )

@@ -8,10 +8,11 @@ in worker processes (MetaDrive) or in process (toy). Per env group round:
    send the next decisions (the other groups' workers keep stepping meanwhile);
 2. learner updates owed by the replay ratio (``ratio * new decisions / batch``, at most
    ``max_updates_per_round`` at once) -- they too overlap the workers' env steps;
-3. logging; evaluation and checkpoint when due.
+3. logging (:class:`~emts.training.metrics.RunLogs`); evaluation and checkpoint when due.
 
 Counters, schedules (functions of env steps), RNG states, optimiser and replay are all in
-the checkpoint, so ``emts train --resume DIR`` continues where the last checkpoint was taken.
+the checkpoint (:mod:`emts.training.checkpoint`), so ``emts train --resume DIR`` continues
+where the last checkpoint was taken.
 """
 
 from __future__ import annotations
@@ -24,34 +25,29 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from emts.config import from_dict, to_dict
+from emts.episode import EpisodeResult
 from emts.errors import UserError
 from emts.training import build
 from emts.training.actor import ActParams, Actor, search_settings
 from emts.training.algorithms import algorithm_of
 from emts.training.checkpoint import (
-    checkpoints_dir,
-    kept_checkpoint_states,
+    RunRandomness,
+    drop_interrupted_checkpoints,
     latest_checkpoint,
-    load_optimizer,
     read_training_checkpoint,
-    save_training_checkpoint,
+    restore_run,
+    save_run,
 )
 from emts.training.config import TrainConfig, without_retired_options
 from emts.training.evaluator import evaluate_greedy
 from emts.training.learner import Learner, TrainingDiverged
-from emts.training.metrics import EVAL_EPISODE_FIELDS, EVAL_FIELDS, CsvLog, TensorBoard, plot_learning_curve
+from emts.training.metrics import RunLogs
 from emts.training.replay import ReplayBuffer, ReplayStore
 from emts.training.scenarios import scenario_of
-from emts.training.selfplay import Collector, EpisodeStats
+from emts.training.selfplay import Collector
 from emts.training.targets import make_unroll_batch
-
-STATE_FORMAT = 1
-TRAIN_FIELDS = ("env_steps", "decisions", "episodes", "learner_steps", "wall_s", "env_steps_per_s", "replay_decisions",
-                "loss_total", "loss_value", "loss_reward", "loss_policy", "entropy", "train_return", "train_success",
-                "train_completion", "gamma", "alpha", "temperature", "replay_ratio")
 
 
 @dataclass
@@ -78,21 +74,17 @@ class TrainResult:
     evals: list[dict] = field(default_factory=list)
 
 
-def _gen_state(g: torch.Generator) -> torch.Tensor:
-    return g.get_state()
-
-
 class Trainer:
     """Build with :meth:`create` (new run) or :meth:`resume` (existing run directory)."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, state: dict | None = None, ckpt_path: Path | None = None):
-        self.cfg = cfg
-        self.run_dir = Path(run_dir)
         from emts.utils.torchsetup import setup_torch
+
+        self.cfg, self.run_dir = cfg, Path(run_dir)
         setup_torch(cfg.threads)
         self.parts = build.build_parts(cfg)
         self.adapter = self.parts.adapter
-        self.settings = search_settings(cfg, self.adapter)
+        settings = search_settings(cfg, self.adapter)
         self.net = build.new_network(cfg, self.parts, cfg.seed)
         algo = algorithm_of(cfg)
         # the algorithm's extra loss terms and batches (EfficientImitate: demonstrations, discriminator, bc)
@@ -100,11 +92,12 @@ class Trainer:
         self.learner = Learner(self.net, self.adapter, cfg.learner, cfg.experts.aux_loss_weight if algo.uses_skills else 0.0,
                                extra_terms=self.extension.loss_terms() if self.extension is not None else (),
                                seed=cfg.seed)
-        self.actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 1)
-        self.eval_actor = Actor(self.net, self.adapter, self.settings, seed=cfg.seed + 2)
+        self.actor = Actor(self.net, self.adapter, settings, seed=cfg.seed + 1)
+        self.eval_actor = Actor(self.net, self.adapter, settings, seed=cfg.seed + 2)
         self.sample_rng = np.random.default_rng(cfg.seed + 3)
         self.seed_rng = np.random.default_rng(cfg.seed + 4)
-        self.spec = build.replay_spec(cfg, self.parts, self.settings.num_samples)
+        self.randomness = RunRandomness(self.actor, self.eval_actor, self.learner, self.sample_rng, self.seed_rng)
+        self.spec = build.replay_spec(cfg, self.parts, settings.num_samples)
         self.store = ReplayStore(self.run_dir / "replay")
         self.replay = ReplayBuffer(self.spec, cfg.replay.capacity_decisions)
         self.counters = Counters()
@@ -112,15 +105,10 @@ class Trainer:
         if state is not None:
             self._restore(state, ckpt_path)
         self.policy_kind = cfg.targets.policy_target if self.adapter.uses_experts else "visits"
-        self.train_log = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
-        self.eval_log = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
-        self.eval_episode_log = CsvLog(self.run_dir / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
-        self.recent: deque[EpisodeStats] = deque(maxlen=50)
+        self.logs = RunLogs(self.run_dir, cfg.log.tensorboard, cfg.log.export_curve, f"{cfg.algo} on {cfg.scenario}")
+        self.recent: deque[EpisodeResult] = deque(maxlen=50)  # the latest self-play episodes (train.csv means)
         self.last_losses: dict[str, float] = {}
-        self.pool = None
-        self.eval_pool = None
-        self.collector = None
-        self.tb = None
+        self.pool = self.eval_pool = self.collector = None
         self._t0 = time.perf_counter()
         self._wall0 = self.counters.wall_s
         self._ckpt_time = time.perf_counter()
@@ -139,8 +127,7 @@ class Trainer:
         from emts.utils.io import atomic_write_json
 
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
-        for stale in ("train.csv", "eval.csv", "eval_episodes.csv"):
-            (run_dir / stale).unlink(missing_ok=True)
+        RunLogs.remove(run_dir)
         return cls(cfg, run_dir)
 
     @classmethod
@@ -154,45 +141,24 @@ class Trainer:
             cfg_file = run_dir / "config.json"
             if not cfg_file.is_file():
                 raise UserError(f"cannot resume: {run_dir} holds no training run (no config.json, no checkpoint)")
-            cfg = _with_changes(from_dict(TrainConfig, without_retired_options(json.loads(cfg_file.read_text()))), env_steps, log)
+            cfg = _with_changes(json.loads(cfg_file.read_text()), env_steps, log)
             sys.stderr.write(f"emts: note: {run_dir} has no checkpoint yet; starting it again from scratch\n")
-            for stale in ("train.csv", "eval.csv", "eval_episodes.csv"):
-                (run_dir / stale).unlink(missing_ok=True)
+            RunLogs.remove(run_dir)
             return cls(cfg, run_dir)
         state, _, _ = read_training_checkpoint(ckpt)
-        cfg = _with_changes(from_dict(TrainConfig, without_retired_options(state["config"])), env_steps, log)
-        # a checkpoint directory newer than the one named by latest.json is an interrupted write
-        for d in checkpoints_dir(run_dir).glob("ckpt_*"):
-            if d.is_dir() and d.name > ckpt.name:
-                import shutil
-
-                shutil.rmtree(d, ignore_errors=True)
+        cfg = _with_changes(state["config"], env_steps, log)
+        drop_interrupted_checkpoints(run_dir, ckpt)
         return cls(cfg, run_dir, state, ckpt)
 
     def _restore(self, state: dict, ckpt: Path) -> None:
-        if state.get("format") != STATE_FORMAT:
-            raise UserError(f"checkpoint {ckpt} has state format {state.get('format')!r}, expected {STATE_FORMAT}")
-        from emts.networks.muzero import MuZeroNet
-
-        net = MuZeroNet.load(ckpt / "model.safetensors", expected=self.parts.network_config)
-        self.net.load_state_dict(net.state_dict())
-        _, tensors, meta = read_training_checkpoint(ckpt)
-        load_optimizer(self.learner.optimizer, tensors, meta)
-        self.actor.gen.set_state(tensors["rng.actor"])
-        self.eval_actor.gen.set_state(tensors["rng.eval_actor"])
-        self.learner.gen.set_state(tensors["rng.learner"])
-        torch.set_rng_state(tensors["rng.torch_global"])
-        rng = state["rng"]
-        for gen, key in ((self.actor.rng, "actor"), (self.eval_actor.rng, "eval_actor"), (self.sample_rng, "sample"),
-                         (self.seed_rng, "seeds")):
-            gen.bit_generator.state = rng[key]
+        self.replay = restore_run(ckpt, state, self.net, self.parts.network_config, self.learner.optimizer,
+                                  self.randomness, self.store, self.cfg.replay.capacity_decisions)
         self.counters = Counters(**state["counters"])
         self.learner.steps = self.counters.learner_steps
         was, now = state.get("components", {}), self.component_names()
         if was and was != now:
             sys.stderr.write(f"emts: note: this run was trained with {was}, it continues with {now}\n")
         self.evals = list(state.get("evals", []))
-        self.replay = self.store.restore(state["replay"], self.cfg.replay.capacity_decisions)
 
     # -- schedules -------------------------------------------------------------------------
     def act_params(self, noise: bool = True) -> ActParams:
@@ -207,9 +173,9 @@ class Trainer:
                 "temperature": self.cfg.temperature.value(t)}
 
     # -- pieces of the loop ----------------------------------------------------------------
-    def _on_trajectory(self, traj, stats: EpisodeStats) -> None:
+    def _on_trajectory(self, traj, episode: EpisodeResult) -> None:
         self.replay.add(traj)
-        self.recent.append(stats)
+        self.recent.append(episode)
         self.counters.episodes += 1
 
     def _learn(self, new_decisions: int) -> None:
@@ -238,22 +204,17 @@ class Trainer:
         return self._wall0 + time.perf_counter() - self._t0
 
     def _log_train(self) -> None:
-        c = self.counters
-        recent = list(self.recent)
-        wall = self._wall()
+        c, recent = self.counters, list(self.recent)
+        mean = lambda key: float(np.mean([getattr(e, key) for e in recent])) if recent else 0.0  # noqa: E731
         row = {"env_steps": c.env_steps, "decisions": c.decisions, "episodes": c.episodes,
-               "learner_steps": c.learner_steps, "wall_s": wall,
+               "learner_steps": c.learner_steps, "wall_s": self._wall(),
                "env_steps_per_s": (c.env_steps - self._steps0) / max(time.perf_counter() - self._t0, 1e-9),
-               "replay_decisions": self.replay.num_decisions,
-               "replay_ratio": c.samples_trained / max(c.decisions, 1),
-               "train_return": float(np.mean([e.episode_return for e in recent])) if recent else 0.0,
-               "train_success": float(np.mean([e.success for e in recent])) if recent else 0.0,
-               "train_completion": float(np.mean([e.route_completion for e in recent])) if recent else 0.0,
-               **self.schedule_values()}
+               "replay_decisions": self.replay.num_decisions, "replay_ratio": c.samples_trained / max(c.decisions, 1),
+               "train_return": mean("episode_return"), "train_success": mean("success"),
+               "train_completion": mean("route_completion"), **self.schedule_values()}
         for k, v in self.last_losses.items():
             row["entropy" if k == "entropy" else f"loss_{k}"] = v
-        self.train_log.append(row)
-        self.tb.scalars("train", row, c.env_steps)
+        self.logs.train_row(row, c.env_steps)
 
     def evaluate(self) -> dict:
         if self.eval_pool is None:
@@ -262,28 +223,12 @@ class Trainer:
         summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False),
                                   episodes)
         c = self.counters
-        self.eval_episode_log.extend({"env_steps": c.env_steps, **ep} for ep in sorted(episodes, key=lambda e: e["seed"]))
         row = {"env_steps": c.env_steps, "decisions": c.decisions, "learner_steps": c.learner_steps,
                "wall_s": self._wall(), **summary, **self.schedule_values()}
         self.evals.append(row)
-        self.eval_log.append(row)
-        self.tb.scalars("eval", row, c.env_steps)
-        self.tb.flush()
+        self.logs.eval_row(row, episodes, c.env_steps)
         c.last_eval_steps = c.env_steps
-        plot_learning_curve(self.run_dir / "eval.csv", self.run_dir / "curve.png",
-                            f"{self.cfg.algo} on {self.cfg.scenario}")
-        if self.cfg.log.export_curve:
-            self._export_curve(Path(self.cfg.log.export_curve))
         return row
-
-    def _export_curve(self, prefix: Path) -> None:
-        from emts.utils.io import atomic_path
-
-        for src, suffix in ((self.run_dir / "eval.csv", ".csv"), (self.run_dir / "curve.png", ".png")):
-            if src.is_file():
-                with atomic_path(prefix.with_name(prefix.name + suffix)) as tmp:
-                    tmp.write_bytes(src.read_bytes())
-                    tmp.chmod(0o644)  # mkstemp makes 0600 files; these are meant to be shared
 
     def checkpoint(self) -> Path:
         if not self.learner.parameters_finite():
@@ -291,24 +236,10 @@ class Trainer:
                                    "checkpoint is kept: lower --learner.lr and resume")
         c = self.counters
         c.wall_s = self._wall()
-        manifest = self.store.sync(self.replay)
-        state = {
-            "format": STATE_FORMAT, "config": to_dict(self.cfg), "counters": c.to_json(),
-            "schedules": self.schedule_values(), "evals": self.evals, "replay": manifest,
-            "rng": {"actor": self.actor.rng.bit_generator.state, "eval_actor": self.eval_actor.rng.bit_generator.state,
-                    "sample": self.sample_rng.bit_generator.state, "seeds": self.seed_rng.bit_generator.state},
-            "components": self.component_names(),
-        }
-        rng_tensors = {"actor": _gen_state(self.actor.gen), "eval_actor": _gen_state(self.eval_actor.gen),
-                       "learner": _gen_state(self.learner.gen), "torch_global": torch.get_rng_state()}
-        name = f"ckpt_{c.env_steps:012d}"
-        path = save_training_checkpoint(self.run_dir, name, self.net, self.learner.optimizer, rng_tensors, state,
-                                        keep=self.cfg.checkpoint.keep)
-        # replay chunks referenced by any kept checkpoint survive
-        live = {ch["file"] for st in kept_checkpoint_states(self.run_dir) for ch in st.get("replay", {}).get("chunks", [])}
-        for f in (self.run_dir / "replay").glob("chunk_*.npz"):
-            if f.name not in live:
-                f.unlink(missing_ok=True)
+        state = {"config": to_dict(self.cfg), "counters": c.to_json(), "schedules": self.schedule_values(),
+                 "evals": self.evals, "components": self.component_names()}
+        path = save_run(self.run_dir, c.env_steps, state, self.net, self.learner.optimizer, self.randomness,
+                        self.replay, self.store, self.cfg.checkpoint.keep)
         c.last_ckpt_steps = c.env_steps
         self._ckpt_time = time.perf_counter()
         return path
@@ -319,24 +250,34 @@ class Trainer:
         return {"decoder": component_name(self.parts.decoder) if self.parts.decoder is not None else None,
                 "experts": component_name(self.parts.experts) if self.parts.experts is not None else None}
 
-    # -- the loop --------------------------------------------------------------------------
-    def run(self) -> TrainResult:
-        from tqdm import tqdm
+    def _due(self) -> None:
+        """Evaluate (and checkpoint) or only checkpoint, when their interval has passed."""
+        c, cfg = self.counters, self.cfg
+        if c.env_steps - c.last_eval_steps >= cfg.eval.every_env_steps:
+            self.evaluate()
+            self.checkpoint()
+        elif (c.env_steps - c.last_ckpt_steps >= cfg.checkpoint.every_env_steps
+              or time.perf_counter() - self._ckpt_time >= 60.0 * cfg.checkpoint.every_minutes):
+            self.checkpoint()
 
+    def _start_session(self) -> None:
         from emts.utils.run_info import write_run_info
 
         cfg, c = self.cfg, self.counters
-        _sigterm_as_interrupt()
         c.sessions += 1
         self._steps0 = c.env_steps
         write_run_info(self.run_dir, cfg, cfg.seed, algo=cfg.algo, components=self.component_names(),
                        session=c.sessions, resumed_from_env_steps=c.env_steps if c.sessions > 1 else None,
                        replay_bytes_per_decision=self.replay.bytes_per_decision())
-        # drop log rows the previous session wrote after its last checkpoint
-        self.train_log.truncate_after(c.env_steps)
-        self.eval_log.truncate_after(c.env_steps if c.last_eval_steps >= 0 else -1)
-        self.eval_episode_log.truncate_after(c.env_steps if c.last_eval_steps >= 0 else -1)
-        self.tb = TensorBoard(self.run_dir / "tb" if cfg.log.tensorboard else None, purge_step=c.env_steps or None)
+        self.logs.open(c.env_steps, evaluated=c.last_eval_steps >= 0)
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        from tqdm import tqdm
+
+        cfg, c = self.cfg, self.counters
+        _sigterm_as_interrupt()
+        self._start_session()
         bar = tqdm(total=cfg.env_steps, initial=min(c.env_steps, cfg.env_steps), unit="step", dynamic_ncols=True,
                    disable=not cfg.log.progress, desc=f"{cfg.algo} {cfg.scenario}", smoothing=0.05)
         try:
@@ -346,12 +287,7 @@ class Trainer:
                 self.checkpoint()
             self._bar_postfix(bar)
             if c.env_steps < cfg.env_steps:
-                self.pool = build.make_pool(cfg, cfg.selfplay.workers)
-                seed_limit = build.train_seed_limit(cfg)
-                self.collector = Collector(self.pool, self.actor, self.spec, cfg.selfplay.groups,
-                                           lambda: int(self.seed_rng.integers(0, seed_limit)), self._on_trajectory,
-                                           cfg.targets.timeout_is_terminal)
-                self.collector.start(self.act_params())
+                self.collector = self._start_selfplay()
                 next_log = c.decisions + cfg.log.every_decisions
                 while c.env_steps < cfg.env_steps:
                     for g in range(len(self.collector.groups)):
@@ -362,15 +298,9 @@ class Trainer:
                         self._learn(rs.decisions)
                         if c.decisions >= next_log:
                             self._log_train()
-                            self._bar_postfix(bar)
                             next_log = c.decisions + cfg.log.every_decisions
-                        if c.env_steps - c.last_eval_steps >= cfg.eval.every_env_steps:
-                            self.evaluate()
-                            self.checkpoint()
-                            self._bar_postfix(bar)
-                        elif (c.env_steps - c.last_ckpt_steps >= cfg.checkpoint.every_env_steps
-                              or time.perf_counter() - self._ckpt_time >= 60.0 * cfg.checkpoint.every_minutes):
-                            self.checkpoint()
+                        self._due()
+                        self._bar_postfix(bar)
                         if c.env_steps >= cfg.env_steps:
                             break
             if c.last_eval_steps != c.env_steps:
@@ -389,6 +319,16 @@ class Trainer:
             bar.close()
             self.close()
         return TrainResult(self.run_dir, self.counters, self.evals)
+
+    def _start_selfplay(self) -> Collector:
+        """Self-play (see docs/design.md, "A self-play backend"): envs, the actor, replay hand-off."""
+        self.pool = build.make_pool(self.cfg, self.cfg.selfplay.workers)
+        seed_limit = build.train_seed_limit(self.cfg)
+        collector = Collector(self.pool, self.actor, self.spec, self.cfg.selfplay.groups,
+                              lambda: int(self.seed_rng.integers(0, seed_limit)), self._on_trajectory,
+                              self.cfg.targets.timeout_is_terminal)
+        collector.start(self.act_params())
+        return collector
 
     def _bar_postfix(self, bar) -> None:
         last = self.evals[-1] if self.evals else None
@@ -409,9 +349,7 @@ class Trainer:
                 except Exception:
                     pass
         self.pool = self.eval_pool = None
-        if self.tb is not None:
-            self.tb.close()
-            self.tb = None
+        self.logs.close()
 
 
 def _sigterm_as_interrupt() -> None:
@@ -426,8 +364,9 @@ def _sigterm_as_interrupt() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def _with_changes(cfg: TrainConfig, env_steps: int | None, log: dict | None) -> TrainConfig:
-    d = to_dict(cfg)
+def _with_changes(stored: dict, env_steps: int | None, log: dict | None) -> TrainConfig:
+    """A stored run config (retired options dropped) with a new budget and logging."""
+    d = to_dict(from_dict(TrainConfig, without_retired_options(stored)))
     if env_steps is not None:
         d["env_steps"] = int(env_steps)
     d["log"] = {**d["log"], **(log or {})}
