@@ -75,3 +75,18 @@ def test_real_metadrive_workers():
         obs, rew, term, trunc, infos = v.step(np.tile([0.5, 0.0], (2, 10, 1)))
         assert rew[0] == pytest.approx(rew[1]) and rew[0] > 0
         assert [i["skill_steps"] for i in infos] == [10, 10]
+
+
+def slow_task(env, seconds: float) -> float:
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+def test_map_unordered_tasks_may_outlast_the_request_timeout(venv):
+    """A whole episode is one task: it may take longer than one step's timeout (3 s here)."""
+    out = list(venv.map_unordered(slow_task, [(3.5,)]))
+    assert out == [(0, True, 3.5)]
+    out = list(venv.map_unordered(slow_task, [(3.0,)], retries=0, task_timeout_s=0.5))
+    assert out[0][:2] == (0, False) and "timeout" in out[0][2]

@@ -196,12 +196,16 @@ class ProcessVectorEnv:
         indices = list(range(self.num_envs)) if indices is None else list(indices)
         return self._request(indices, "call", [(fn, tuple(a)) for a in args_per_env])
 
-    def map_unordered(self, fn: Callable, args_list: Sequence[tuple], retries: int = 1):
+    def map_unordered(self, fn: Callable, args_list: Sequence[tuple], retries: int = 1,
+                      task_timeout_s: float | None = None):
         """Run ``fn(env, *args)`` for every args tuple on whichever worker is free.
 
         Yields ``(position, ok, result_or_reason)`` as tasks finish. A task whose worker dies
         or hangs is retried ``retries`` times on the restarted worker, then reported failed.
+        A task (often a whole episode) may run ``task_timeout_s`` (default: ``timeout_s``, at
+        least 30 minutes: a paper-protocol episode of 2,000 steps takes minutes on a loaded machine).
         """
+        task_timeout = task_timeout_s if task_timeout_s is not None else max(self.timeout_s, 1800.0)
         pending = list(enumerate(args_list))[::-1]
         attempts = {k: 0 for k in range(len(args_list))}
         busy: dict[int, tuple[int, float]] = {}  # worker -> (task position, deadline)
@@ -209,7 +213,7 @@ class ProcessVectorEnv:
         def dispatch(i: int) -> None:
             k, args = pending.pop()
             self._conns[i].send(("call", (fn, tuple(args))))
-            busy[i] = (k, time.monotonic() + self.timeout_s)
+            busy[i] = (k, time.monotonic() + task_timeout)
 
         for i in range(self.num_envs):
             if pending:
@@ -227,7 +231,7 @@ class ProcessVectorEnv:
                     if not self._procs[i].is_alive():
                         status, payload = "died", f"exit code {self._procs[i].exitcode}"
                     elif time.monotonic() > deadline:
-                        status, payload = "timeout", f"no answer within {self.timeout_s:.0f} s"
+                        status, payload = "timeout", f"no answer within {task_timeout:.0f} s"
                     else:
                         continue
                 del busy[i]
