@@ -7,9 +7,10 @@ The driving scenarios (MetaDrive: highway, roundabout, intersection) share one r
 the toy lane task (:mod:`emts.training.toy`) is a record of its own, so no code asks
 "is this the toy task?".
 
-To add a scenario: give the env a factory (``emts.envs`` for a MetaDrive map), then register a
-record here (its name also goes into ``emts.training.names.TRAIN_SCENARIOS``, which the command
-line reads without importing torch).
+To add a scenario: a MetaDrive map registered in ``emts.envs`` (``SCENARIOS``) gets its record
+here automatically; a task of its own gets a ``TrainingScenario`` subclass registered below
+(and its name in ``emts.training.names.TRAIN_SCENARIOS``, which the command line reads without
+importing torch).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import dataclasses
 from functools import partial
 from typing import Any, Callable
 
+from emts.envs.config import SCENARIOS
 from emts.errors import UserError
 from emts.training.config import TrainConfig
 from emts.training.toy import TOY_NETWORK
@@ -153,7 +155,7 @@ class ToyScenario(TrainingScenario):
 
 
 TRAINING_SCENARIOS: dict[str, TrainingScenario] = {
-    **{name: DrivingScenario(name) for name in ("highway", "roundabout", "intersection")},
+    **{name: DrivingScenario(name) for name in SCENARIOS},  # every MetaDrive scenario of emts.envs
     "toy": ToyScenario(),
 }
 
