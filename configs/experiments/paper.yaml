@@ -49,14 +49,17 @@ final_evaluations:
   heldout_maps: {maps: heldout}
 
 algorithms:
+  # hours_per_cell: one cell's wall time on a quiet 2-core machine (docs/experiments.md, Sizing);
+  # `--max-hours` does not start a cell from 0 with less time left (runs/ may not outlive the period)
   emts:
     env_steps_per_decision: 10   # one 1 s skill of 10 env steps per decision
+    hours_per_cell: 2.5
     seeds: [0, 1, 2]
     settings:
       experts:                   # the expert schedules decay over the cell's budget
         alpha: {start: 0.5, end: 0.1, decay_steps: 150000}
         gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
-  muzero: {}                     # 49 discrete actions, full expansion
-  smz-discrete: {}               # K of the 49 actions sampled
-  smz-continuous: {}             # K continuous actions sampled
-  efficient-imitate: {}          # needs demonstrations: emts experts collect (docs/experiments.md)
+  muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
+  smz-discrete: {hours_per_cell: 5.0}        # K of the 49 actions sampled
+  smz-continuous: {hours_per_cell: 5.0}      # K continuous actions sampled
+  efficient-imitate: {hours_per_cell: 5.0}   # needs demonstrations: emts experts collect (docs/experiments.md)
