@@ -59,16 +59,19 @@ class RandomDriver:
 class MetaDrivePolicyDriver:
     """Wraps a MetaDrive policy class acting on the ego vehicle (IDM, the shipped PPO expert)."""
 
-    def __init__(self, name: str, policy_cls, **attrs):
+    def __init__(self, name: str, policy_cls, protocol_attrs: dict[str, dict] | None = None, **attrs):
         self.name = name
         self.policy_cls = policy_cls
         self.attrs = attrs  # class-attribute overrides, e.g. NORMAL_SPEED, for expert variants
+        self.protocol_attrs = protocol_attrs or {}  # protocol name -> further overrides (the env's protocol picks)
         self.policy = None
 
     def reset(self, env, seed: int) -> None:
         cls = self.policy_cls
-        if self.attrs:
-            cls = type(f"{cls.__name__}_{self.name}", (cls,), dict(self.attrs))
+        protocol = getattr(getattr(env, "cfg", None), "protocol", None)
+        attrs = {**self.attrs, **self.protocol_attrs.get(protocol, {})}
+        if attrs:
+            cls = type(f"{cls.__name__}_{self.name}", (cls,), attrs)
         self.policy = cls(env.vehicle, seed)
 
     def act(self, obs, env) -> np.ndarray:
@@ -94,6 +97,21 @@ EXPERT_STYLES: dict[str, dict] = {
                           LANE_CHANGE_FREQ=10 ** 9, LANE_CHANGE_SPEED_INCREASE=1000, SAFE_LANE_CHANGE_DISTANCE=15,
                           SAFE_BACK_DISTANCE=15, GAP_GAIN=0.0, LATERAL_ACCEL=4.0, CONFLICT_HORIZON=2.0),
 }
+#: Under the paper protocol (4-6 lanes, slow traffic released at reset, docs/scenarios.md) the three
+#: styles are pulled further apart, so that their intention encoders propose distinguishable skills
+#: (docs/experts.md, "The paper protocol"): a keep-right slow follower, a keep-left fast overtaker,
+#: and a lane keeper at a middle speed that overtakes only a much slower car and stays where it went.
+PAPER_STYLE_CHANGES: dict[str, dict] = {
+    "expert-normal": dict(NORMAL_SPEED=30, TIME_HEADWAY=2.5, MIN_GAP=6.0, IDM_ACCEL=1.0, IDM_DECEL=2.0,
+                          LANE_CHANGE_FREQ=30, LANE_CHANGE_SPEED_INCREASE=8, SAFE_LANE_CHANGE_DISTANCE=20,
+                          SAFE_BACK_DISTANCE=15, PREFERRED_LANE="right"),
+    "expert-aggressive": dict(NORMAL_SPEED=65, TIME_HEADWAY=0.5, MIN_GAP=2.0, IDM_ACCEL=3.0, IDM_DECEL=4.0,
+                              LANE_CHANGE_FREQ=5, LANE_CHANGE_SPEED_INCREASE=2, SAFE_LANE_CHANGE_DISTANCE=8,
+                              SAFE_BACK_DISTANCE=6, PREFERRED_LANE="left"),
+    "expert-cruise": dict(NORMAL_SPEED=45, TIME_HEADWAY=1.2, MIN_GAP=3.0, IDM_ACCEL=2.0, IDM_DECEL=3.0,
+                          LANE_CHANGE_FREQ=40, LANE_CHANGE_SPEED_INCREASE=12, SAFE_LANE_CHANGE_DISTANCE=15,
+                          SAFE_BACK_DISTANCE=12, PREFERRED_LANE=None),
+}
 #: The three demonstrators of the shipped encoders; ``expert-ppo`` (MetaDrive's PPO expert,
 #: deterministic) is available as a driver too, but crashes in most roundabout episodes.
 EXPERTS = ("expert-normal", "expert-aggressive", "expert-cruise")
@@ -116,7 +134,7 @@ def make_driver(name: str) -> Driver:
     if name in EXPERT_STYLES:
         from emts.experts.policies import StyledIDMPolicy
 
-        return MetaDrivePolicyDriver(name, StyledIDMPolicy, **EXPERT_STYLES[name])
+        return MetaDrivePolicyDriver(name, StyledIDMPolicy, {"paper": PAPER_STYLE_CHANGES[name]}, **EXPERT_STYLES[name])
     if name == "expert-ppo":
         from emts.experts.policies import DeterministicExpertPolicy
 

@@ -53,6 +53,26 @@ def default_checkpoint(name: str) -> Path:
     return ASSET_DIR / f"{name}.safetensors"
 
 
+#: Shipped encoder sets per scenario protocol (docs/experts.md, "What is shipped"): the strict
+#: protocol's DAgger-trained set (what the EMTS recipe used before protocols existed) and the paper
+#: protocol's set, trained on paper-protocol demonstrations. A folder ``<set>/<scenario>/`` holding
+#: all three encoders takes precedence over the set's pooled encoders for that scenario.
+SHIPPED_SETS = {"strict": ASSET_DIR / "dagger", "paper": ASSET_DIR / "paper"}
+
+
+def shipped_encoder_paths(protocol: str, scenario: str) -> tuple[Path, ...]:
+    """The shipped encoders (one per expert of :data:`DEFAULT_EXPERTS`) for a scenario protocol."""
+    if protocol not in SHIPPED_SETS:
+        raise UserError(f"no shipped expert encoders for protocol {protocol!r}; choose one of {', '.join(SHIPPED_SETS)}")
+    root = SHIPPED_SETS[protocol]
+    for folder in (root / scenario, root):
+        paths = tuple(folder / f"{name}.safetensors" for name in DEFAULT_EXPERTS)
+        if all(p.is_file() for p in paths):
+            return paths
+    raise UserError(f"shipped {protocol} expert encoders missing under {root}; train them with `emts experts train` "
+                    "(docs/experts.md)")
+
+
 class EncoderBank(nn.Module):
     """N intention encoders evaluated together: ``forward(obs [B,5,84,84], speed [B]) -> z [B, N, d]``."""
 

@@ -56,6 +56,7 @@ class StyledIDMPolicy(IDMPolicy):
     THROTTLE_ACCEL = 3.0  # m/s^2 given by full throttle (about MetaDrive's default car at low speed)
     BRAKE_DECEL = 5.0  # m/s^2 given by full brake
     GAP_GAIN = 0.0  # km/h of lane speed per metre of free gap ahead (0: compare front cars' speeds only)
+    PREFERRED_LANE = None  # "left" / "right": drift one lane that way whenever it is safe and not slower; None: stay
 
     def act(self, *args, **kwargs):
         self.target_speed = self.NORMAL_SPEED  # lane_change_policy may lower it (creep), curves cap it below
@@ -252,8 +253,32 @@ class StyledIDMPolicy(IDMPolicy):
             if options:
                 speed, f_dist, f_obj, lane = max(options, key=lambda o: (o[0], o[1]))
                 return f_obj, f_dist, lane
+        moved = self._toward_preferred_lane(so, current_lanes, front_speed)
+        if moved is not None:
+            return moved
         self.overtake_timer += 1
         return front, so.front_min_distance(), self.routing_target_lane
+
+    def _toward_preferred_lane(self, so, current_lanes, front_speed):
+        """One lane towards PREFERRED_LANE when its gaps are safe and it is not slower than this lane.
+
+        The lane choice is a style of its own: the same view asks a keep-right and a keep-left
+        driver for opposite steering, which the intention encoders can tell apart.
+        """
+        if self.PREFERRED_LANE is None or self.overtake_timer <= self.LANE_CHANGE_FREQ:
+            return None
+        side, step = (0, -1) if self.PREFERRED_LANE == "left" else (-1, 1)
+        idx = current_lanes.index(self.routing_target_lane)
+        exists = so.left_lane_exist() if side == 0 else so.right_lane_exist()
+        if not exists or not 0 <= idx + step < len(current_lanes):
+            return None
+        f_dist, b_dist = so.front_dist[side], so.back_dist[side]
+        if f_dist < self.SAFE_LANE_CHANGE_DISTANCE or b_dist < self.SAFE_BACK_DISTANCE:
+            return None
+        f_obj = so.front_objs[side]
+        if self._lane_speed(f_obj, f_dist) < min(front_speed, self.NORMAL_SPEED) - self.LANE_CHANGE_SPEED_INCREASE:
+            return None
+        return f_obj, f_dist, current_lanes[idx + step]
 
 
 class DeterministicExpertPolicy(BasePolicy):

@@ -56,6 +56,9 @@ class EncoderTrainConfig:
     brake_weight: float = param(1.0, "loss weight of braking windows (mean throttle below brake_threshold): "
                                 "braking is 2-4 % of highway windows, so plain MSE barely learns it", low=0.0, high=1000.0)
     brake_threshold: float = param(-0.1, "mean throttle below which a window counts as braking", low=-1.0, high=1.0)
+    failure_drop_steps: int = param(0, "outcome-aware data: drop training windows that start within this many "
+                                    "steps of an episode's end by a crash or leaving the road (0: keep all)", low=0,
+                                    high=100000)
     seed: int = param(0, "seed of initialisation and batching", low=0)
     threads: int = param(1, "torch CPU threads", low=1, high=256)
 
@@ -64,10 +67,16 @@ def is_validation(scenario: str, seed: int, share: float) -> bool:
     return (zlib.crc32(f"{scenario}:{int(seed)}".encode()) & 0xFFFFFFFF) / 2 ** 32 < share
 
 
-def episode_windows(ep: dict, T: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Windows of an episode; in a mixed-control episode only those the expert drove throughout."""
+def episode_windows(ep: dict, T: int, stride: int, failure_drop_steps: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Windows of an episode; in a mixed-control episode only those the expert drove throughout.
+
+    ``failure_drop_steps``: in an episode that ended by a crash or out of road, windows starting
+    within that many steps of the end are dropped (what led into the failure is not imitated)."""
     L = int(ep["length"])
     starts = np.arange(0, L - T + 1, stride)
+    if failure_drop_steps and (bool(ep.get("crash", False)) or bool(ep.get("out_of_road", False))):
+        starts = starts[starts < L - failure_drop_steps]
     if "expert_control" in ep and len(starts):
         c = np.concatenate([[0], np.cumsum(np.asarray(ep["expert_control"], np.int64))])
         starts = starts[c[starts + T] - c[starts] == T]
@@ -98,7 +107,8 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
         for s in d.seeds:
             ep = d.load(s)
             which = "val" if s in val_seeds else "train"
-            o, v, a, t = episode_windows(ep, T, cfg.val_stride if which == "val" else cfg.stride)
+            o, v, a, t = episode_windows(ep, T, cfg.val_stride if which == "val" else cfg.stride,
+                                         cfg.failure_drop_steps if which == "train" else 0)
             if len(t):
                 parts[which].append((o, v, a, np.full(len(t), d.scenario), np.full(len(t), s), t))
             split[d.scenario][which].append(int(s))
