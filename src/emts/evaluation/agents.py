@@ -5,7 +5,8 @@ per-step driver) or a skill ``[T, 2]`` (executed without re-planning). Specs:
 
 * a built-in driver name: ``idm``, ``ppo-expert``, ``random``, ``constant``;
 * ``encoder:PATH``: an expert intention encoder driving through the skill decoder;
-* a trained run directory or checkpoint file (EMTS and the baselines).
+* a trained run directory or checkpoint file (EMTS and the baselines);
+* ``pretrained:SCENARIO``: the network shipped for that scenario (``emts/assets/agents/``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,12 @@ def make_agent(spec: str, agent_overrides: tuple[str, ...] = ()):
         except ImportError:
             raise UserError("expert intention encoders are not available in this build") from None
         return EncoderAgent.load(spec.split(":", 1)[1])
-    path = Path(spec)
+    if spec.startswith("pretrained:"):
+        from emts.api import _pretrained_path
+
+        path = _pretrained_path(spec.split(":", 1)[1])
+    else:
+        path = Path(spec)
     if path.exists():
         try:
             from emts.training.agent import load_trained_agent
@@ -38,4 +44,4 @@ def make_agent(spec: str, agent_overrides: tuple[str, ...] = ()):
 
         return load_trained_agent(path, parse_agent_overrides(agent_overrides))
     raise UserError(f"unknown policy {spec!r}: use a built-in driver ({', '.join(BUILTIN_DRIVERS)}), "
-                    "encoder:PATH, or an existing run directory / checkpoint")
+                    "encoder:PATH, pretrained:SCENARIO, or an existing run directory / checkpoint")
