@@ -267,6 +267,8 @@ class StyledIDMPolicy(IDMPolicy):
         """
         if self.PREFERRED_LANE is None or self.overtake_timer <= self.LANE_CHANGE_FREQ:
             return None
+        if getattr(self.routing_target_lane, "radius", None):  # not in curves: a roundabout's keep-right left the road
+            return None
         side, step = (0, -1) if self.PREFERRED_LANE == "left" else (-1, 1)
         idx = current_lanes.index(self.routing_target_lane)
         exists = so.left_lane_exist() if side == 0 else so.right_lane_exist()
@@ -278,7 +280,11 @@ class StyledIDMPolicy(IDMPolicy):
         f_obj = so.front_objs[side]
         if self._lane_speed(f_obj, f_dist) < min(front_speed, self.NORMAL_SPEED) - self.LANE_CHANGE_SPEED_INCREASE:
             return None
-        return f_obj, f_dist, current_lanes[idx + step]
+        lane = current_lanes[idx + step]
+        nxt = self.control_object.navigation.next_ref_lanes
+        if nxt and not any(lane.is_previous_lane_of(ln) for ln in nxt):
+            return None  # a lane that does not go on along the route (the outer lane before a roundabout left the road)
+        return f_obj, f_dist, lane
 
 
 class DeterministicExpertPolicy(BasePolicy):
