@@ -198,3 +198,59 @@ def _load() -> float:
         return round(os.getloadavg()[0], 2)
     except OSError:
         return float("nan")
+
+
+# -- the whole training loop -------------------------------------------------------------------------
+
+
+def bench_train(cfg, steps: int) -> dict:
+    """``emts bench train``: real training (self-play + learner at the configured replay ratio) on
+    ``cfg``'s backend. The replay is first filled to the warm-up (``learner.min_replay_decisions``,
+    untimed); then ``steps`` env steps are timed. CPU seconds come from the processes' own clocks:
+    simulation from the env steps (``info["sim_cpu_s"]``), planning from the self-play processes,
+    learning from the learner's process; ``parallel_efficiency = (CPU seconds / cores) / wall``."""
+    import tempfile
+    from pathlib import Path
+
+    from emts.config import replace
+    from emts.training.trainer import Trainer
+
+    never = 10**12
+    cfg = replace(cfg, env_steps=never, eval=replace(cfg.eval, at_start=False, every_env_steps=never),
+                  checkpoint=replace(cfg.checkpoint, every_env_steps=never, every_minutes=1e9),
+                  log=replace(cfg.log, progress=False, tensorboard=False, export_curve=""))
+    lc = cfg.learner
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    load0 = _load()
+    with tempfile.TemporaryDirectory(prefix="emts-bench-train-") as tmp:
+        tr = Trainer.create(cfg, Path(tmp) / "run")
+        try:
+            tr._start_session()
+            c = tr.counters
+            t_warm = time.perf_counter()
+            tr.train_until(lambda: tr.replay.num_decisions >= lc.min_replay_decisions)
+            warmup_s = time.perf_counter() - t_warm
+            s0, d0, u0 = c.env_steps, c.decisions, c.learner_steps
+            tr.cpu = {k: 0.0 for k in tr.cpu}
+            tr.lag.row()
+            t0 = time.perf_counter()
+            tr.train_until(lambda: c.env_steps >= s0 + steps)  # it ends with the segment's owed updates done
+            wall = time.perf_counter() - t0
+            lag = tr.lag.row()
+            seg_steps, seg_decisions, done = c.env_steps - s0, c.decisions - d0, c.learner_steps - u0
+            restarts = c.actor_restarts
+        finally:
+            tr.close()
+    cpu = {k: round(v, 2) for k, v in tr.cpu.items()}
+    total = sum(tr.cpu.values())
+    return {"bench": "train", "backend": cfg.backend, "algo": cfg.algo, "scenario": cfg.scenario,
+            "actors": cfg.ray.actors if cfg.backend == "ray" else (cfg.selfplay.actors if cfg.backend == "process" else 0),
+            "workers_per_actor": cfg.selfplay.workers, "groups": cfg.selfplay.groups,
+            "simulations": cfg.search.num_simulations, "steps": seg_steps, "decisions": seg_decisions,
+            "warmup_decisions": lc.min_replay_decisions, "warmup_s": round(warmup_s, 1), "wall_s": round(wall, 2),
+            "env_steps_per_s": seg_steps / wall,
+            "learner_updates": {"done": done, "configured": lc.replay_ratio * seg_decisions / lc.batch_size},
+            "cpu_s": cpu, "cpu_s_total": round(total, 2), "cores": cores,
+            "parallel_efficiency": total / cores / wall, "policy_lag_mean": lag["policy_lag"],
+            "policy_lag_max": lag["policy_lag_max"], "actor_restarts": restarts,
+            "load_average_1min": [load0, _load()]}

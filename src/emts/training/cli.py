@@ -1,4 +1,4 @@
-"""``emts train`` and ``emts bench plan`` / ``emts bench selfplay``."""
+"""``emts train`` and ``emts bench plan`` / ``emts bench selfplay`` / ``emts bench train``."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import sys
 
 from emts.errors import UserError
 
+BACKENDS = ("process", "ray", "serial")
+
 _SECTIONS = ("env", "toy", "network", "search", "experts", "skills", "temperature", "targets", "learner", "replay",
-             "selfplay", "eval", "checkpoint", "log", "imitation")
+             "selfplay", "ray", "eval", "checkpoint", "log", "imitation")
 
 
 def _add_section_flags(p: argparse.ArgumentParser) -> None:
@@ -52,7 +54,7 @@ def load_train_config(args, *, algo: str | None = None, scenario: str | None = N
     data = with_presets(yaml_data, algo, scenario)
     for o in overrides_from_args(args, ""):
         _set_nested(data, *parse_override(o))
-    for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads")):
+    for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads"), ("backend", "backend")):
         if getattr(args, attr, None) is not None:
             data[key] = getattr(args, attr)
     return from_dict(TrainConfig, data)
@@ -62,16 +64,17 @@ def cmd_train(args) -> int:
     from pathlib import Path
 
     if args.resume:
-        extra = [k for k in vars(args) if k.startswith("cfg::") and not k.startswith("cfg::log.")] + [
+        extra = [k for k in vars(args) if k.startswith("cfg::") and not k.startswith(("cfg::log.", "cfg::ray."))] + [
             n for n in ("algo", "scenario", "config_file", "seed", "threads") if getattr(args, n, None) is not None]
         if extra or args.out:
-            raise UserError("--resume continues a run with its own config; only --env-steps and --log.* may be given "
-                            "with it")
+            raise UserError("--resume continues a run with its own config; only --env-steps, --log.*, --backend and "
+                            "--ray.* may be given with it")
         from emts.config import overrides_from_args, parse_override
         from emts.training.trainer import resume
 
         log = dict(parse_override(o) for o in overrides_from_args(args, "log."))
-        res = resume(args.resume, args.env_steps, log)
+        backend = {"backend": args.backend, "ray": dict(parse_override(o) for o in overrides_from_args(args, "ray."))}
+        res = resume(args.resume, args.env_steps, log, backend)
     else:
         cfg = load_train_config(args)
         out = Path(args.out) if args.out else Path("runs") / f"{cfg.algo}_{cfg.scenario}_seed{cfg.seed}"
@@ -98,6 +101,9 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="run directory (default runs/ALGO_SCENARIO_seedS)")
     p.add_argument("--seed", type=int, default=None, help="run seed")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="self-play beside the learner: process (default; actor processes), ray (Ray actors; "
+                        "--ray.address, --ray.actors), serial (one process, in turn; the baseline)")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
     p.add_argument("--config", dest="config_file", default=None, metavar="YAML", help="YAML config (see configs/)")
     p.__class__ = _LazyFlagsParser  # the --section.key flags are added on first parse
@@ -136,6 +142,17 @@ def cmd_bench_selfplay(args) -> int:
     return 0
 
 
+def cmd_bench_train(args) -> int:
+    from emts.cli import print_result
+    from emts.training.bench import bench_train
+
+    if args.steps < 1:
+        raise UserError("--steps must be at least 1")
+    cfg = load_train_config(args)
+    print_result(bench_train(cfg, args.steps), args.json)
+    return 0
+
+
 def register_bench(bench) -> None:
     from emts.training.names import ALGOS
 
@@ -162,3 +179,14 @@ def register_bench(bench) -> None:
     p.add_argument("--samples", type=int, default=20)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_selfplay, config_file=None)
+
+    p = bench.add_parser("train", help="the whole training loop: env steps/s, learner updates, CPU seconds and "
+                                       "parallel efficiency after the replay warm-up")
+    p.add_argument("--config", dest="config_file", default=None, metavar="YAML", help="YAML config (see configs/)")
+    p.add_argument("--algo", choices=ALGOS, default=None)
+    p.add_argument("--scenario", default=None)
+    p.add_argument("--backend", choices=BACKENDS, default=None, help="process (default), ray or serial")
+    p.add_argument("--steps", type=int, default=6000, help="timed env steps (after the warm-up)")
+    p.add_argument("--json", action="store_true")
+    p.__class__ = _LazyFlagsParser  # --section.key flags, e.g. --selfplay.workers 2
+    p.set_defaults(func=cmd_bench_train)

@@ -155,6 +155,22 @@ class SelfPlayConfig:
         0.0, "probability that a self-play decision executes a uniformly drawn root child instead of one from the "
         "visit counts, so the model sees the consequences of the candidates the search does not pick (the stored "
         "visits and policy target stay the search's)", low=0.0, high=1.0)
+    actors: int = param(1, "--backend process: self-play actor processes, each with its own `workers` envs, "
+                        "network copy and search", low=1, high=64)
+    weights_every_updates: int = param(10, "--backend process / ray: learner updates between two weight refreshes of "
+                                       "the actors", low=1, high=100000)
+    rounds_ahead: int = param(2, "--backend process / ray: rounds (one decision per env) an actor may be asked for "
+                              "before the learner has taken the earlier ones; bounds how far actors run ahead", low=1,
+                              high=64)
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    """``--backend ray``: self-play actors on a Ray cluster (docs/training.md)."""
+
+    address: str = param("", "Ray cluster to join, HOST:PORT of `ray start --head` (empty = start a local Ray)")
+    actors: int = param(2, "self-play Ray actors, each with `selfplay.workers` envs", low=1, high=4096)
+    actor_cpus: float = param(1.0, "CPUs Ray reserves for each actor", low=0.0, high=256.0)
 
 
 @dataclass(frozen=True)
@@ -215,6 +231,9 @@ class TrainConfig:
     env_steps: int = param(1_000_000, "environment steps to train for (paper: 1 M)", low=1)
     seed: int = param(0, "run seed (network init, sampling, training seeds)", low=0)
     threads: int = param(1, "torch threads in the main process", low=1, high=64)
+    backend: str = param("process", "self-play beside the learner: process (actor processes on this machine), "
+                         "ray (Ray actors, --ray.*), serial (one process, self-play and learning in turn)",
+                         choices=("process", "ray", "serial"))
     env: EnvConfig = section(EnvConfig, "MetaDrive scenario (env.scenario is set from `scenario`)")
     toy: ToyConfig = section(ToyConfig, "the toy task")
     network: NetworkConfig = section(NetworkConfig, "MuZero network (action fields are set by the algorithm)")
@@ -226,6 +245,7 @@ class TrainConfig:
     learner: LearnerConfig = section(LearnerConfig, "optimisation")
     replay: ReplayConfig = section(ReplayConfig, "replay buffer")
     selfplay: SelfPlayConfig = section(SelfPlayConfig, "self-play workers")
+    ray: RayConfig = section(RayConfig, "Ray cluster (--backend ray)")
     eval: EvalConfig = section(EvalConfig, "periodic evaluation")
     checkpoint: CheckpointConfig = section(CheckpointConfig, "checkpoints")
     log: LogConfig = section(LogConfig, "logging")

@@ -44,6 +44,7 @@ from emts.training.config import TrainConfig, without_retired_options
 from emts.training.evaluator import evaluate_greedy
 from emts.training.learner import Learner, TrainingDiverged
 from emts.training.metrics import RunLogs
+from emts.training.parallel import LagStats, RoundResult, TimedPool, owe_updates, take_round
 from emts.training.replay import ReplayBuffer, ReplayStore
 from emts.training.scenarios import scenario_of
 from emts.training.selfplay import Collector
@@ -62,6 +63,7 @@ class Counters:
     last_eval_steps: int = -1
     last_ckpt_steps: int = -1
     sessions: int = 0
+    actor_restarts: int = 0  # self-play actors restarted after dying (process / ray backends)
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -109,9 +111,13 @@ class Trainer:
         self.recent: deque[EpisodeResult] = deque(maxlen=50)  # the latest self-play episodes (train.csv means)
         self.last_losses: dict[str, float] = {}
         self.pool = self.eval_pool = self.collector = None
+        self.actors = None  # the process / ray backend's self-play actors (emts.training.parallel)
+        self.lag = LagStats()
+        self.cpu = {"simulation": 0.0, "planning": 0.0, "learning": 0.0}  # CPU seconds, for `emts bench train`
         self._t0 = time.perf_counter()
         self._wall0 = self.counters.wall_s
         self._ckpt_time = time.perf_counter()
+        self._next_log: int | None = None
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -131,8 +137,10 @@ class Trainer:
         return cls(cfg, run_dir)
 
     @classmethod
-    def resume(cls, run_dir: str | Path, env_steps: int | None = None, log: dict | None = None) -> "Trainer":
-        """Continue the run in ``run_dir``; ``env_steps`` may extend its budget, ``log`` change its logging."""
+    def resume(cls, run_dir: str | Path, env_steps: int | None = None, log: dict | None = None,
+               backend: dict | None = None) -> "Trainer":
+        """Continue the run in ``run_dir``; ``env_steps`` may extend its budget, ``log`` change its
+        logging, ``backend`` its self-play backend."""
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
             raise UserError(f"cannot resume: {run_dir} is not a directory")
@@ -141,12 +149,12 @@ class Trainer:
             cfg_file = run_dir / "config.json"
             if not cfg_file.is_file():
                 raise UserError(f"cannot resume: {run_dir} holds no training run (no config.json, no checkpoint)")
-            cfg = _with_changes(json.loads(cfg_file.read_text()), env_steps, log)
+            cfg = _with_changes(json.loads(cfg_file.read_text()), env_steps, log, backend)
             sys.stderr.write(f"emts: note: {run_dir} has no checkpoint yet; starting it again from scratch\n")
             RunLogs.remove(run_dir)
             return cls(cfg, run_dir)
         state, _, _ = read_training_checkpoint(ckpt)
-        cfg = _with_changes(state["config"], env_steps, log)
+        cfg = _with_changes(state["config"], env_steps, log, backend)
         drop_interrupted_checkpoints(run_dir, ckpt)
         return cls(cfg, run_dir, state, ckpt)
 
@@ -186,9 +194,14 @@ class Trainer:
         n = min(int(self.counters.update_debt), lc.max_updates_per_round)
         self.counters.update_debt = min(self.counters.update_debt - n, 4.0 * lc.max_updates_per_round)
         for _ in range(n):
-            self.last_losses = self.learner.update(self.sample_batch(lc.batch_size))
-            self.counters.learner_steps += 1
-            self.counters.samples_trained += lc.batch_size
+            self.learn_one()
+
+    def learn_one(self) -> None:
+        """One learner update (paying one owed update)."""
+        lc = self.cfg.learner
+        self.last_losses = self.learner.update(self.sample_batch(lc.batch_size))
+        self.counters.learner_steps += 1
+        self.counters.samples_trained += lc.batch_size
 
     def sample_batch(self, batch_size: int):
         """One training batch of unrolls from the agent's replay, or the algorithm's own batches
@@ -211,7 +224,8 @@ class Trainer:
                "env_steps_per_s": (c.env_steps - self._steps0) / max(time.perf_counter() - self._t0, 1e-9),
                "replay_decisions": self.replay.num_decisions, "replay_ratio": c.samples_trained / max(c.decisions, 1),
                "train_return": mean("episode_return"), "train_success": mean("success"),
-               "train_completion": mean("route_completion"), **self.schedule_values()}
+               "train_completion": mean("route_completion"), **self.schedule_values(),
+               **self.lag.row(), "actor_restarts": c.actor_restarts}
         for k, v in self.last_losses.items():
             row["entropy" if k == "entropy" else f"loss_{k}"] = v
         self.logs.train_row(row, c.env_steps)
@@ -266,9 +280,10 @@ class Trainer:
         cfg, c = self.cfg, self.counters
         c.sessions += 1
         self._steps0 = c.env_steps
-        write_run_info(self.run_dir, cfg, cfg.seed, algo=cfg.algo, components=self.component_names(),
-                       session=c.sessions, resumed_from_env_steps=c.env_steps if c.sessions > 1 else None,
-                       replay_bytes_per_decision=self.replay.bytes_per_decision())
+        self._run_info = dict(algo=cfg.algo, components=self.component_names(), session=c.sessions,
+                              resumed_from_env_steps=c.env_steps if c.sessions > 1 else None,
+                              replay_bytes_per_decision=self.replay.bytes_per_decision(), backend=cfg.backend)
+        write_run_info(self.run_dir, cfg, cfg.seed, **self._run_info, actor_restarts=c.actor_restarts)
         self.logs.open(c.env_steps, evaluated=c.last_eval_steps >= 0)
 
     # -- the loop --------------------------------------------------------------------------
@@ -287,22 +302,7 @@ class Trainer:
                 self.checkpoint()
             self._bar_postfix(bar)
             if c.env_steps < cfg.env_steps:
-                self.collector = self._start_selfplay()
-                next_log = c.decisions + cfg.log.every_decisions
-                while c.env_steps < cfg.env_steps:
-                    for g in range(len(self.collector.groups)):
-                        rs = self.collector.step_group(g, self.act_params())
-                        c.env_steps += rs.env_steps
-                        c.decisions += rs.decisions
-                        bar.update(rs.env_steps)
-                        self._learn(rs.decisions)
-                        if c.decisions >= next_log:
-                            self._log_train()
-                            next_log = c.decisions + cfg.log.every_decisions
-                        self._due()
-                        self._bar_postfix(bar)
-                        if c.env_steps >= cfg.env_steps:
-                            break
+                self.train_until(lambda: c.env_steps >= cfg.env_steps, bar)
             if c.last_eval_steps != c.env_steps:
                 self.evaluate()
             if c.last_ckpt_steps != c.env_steps:
@@ -320,9 +320,79 @@ class Trainer:
             self.close()
         return TrainResult(self.run_dir, self.counters, self.evals)
 
+    def train_until(self, done, bar=None) -> None:
+        """Self-play and learning until ``done()``: in turn (``backend: serial``) or side by side
+        (process / ray: :mod:`emts.training.parallel`); logs, evaluates and checkpoints when due."""
+        if self._next_log is None:
+            self._next_log = self.counters.decisions + self.cfg.log.every_decisions
+        if self.cfg.backend != "serial":
+            from emts.training import parallel
+
+            return parallel.train_until(self, done, bar)
+        c = self.counters
+        if self.collector is None:
+            self.collector = self._start_selfplay()
+        while not done():
+            for g in range(len(self.collector.groups)):
+                cpu0, sim0 = time.process_time(), self.pool.sim_cpu_s
+                rs = self.collector.step_group(g, self.act_params())
+                cpu1 = time.process_time()
+                sim = self.pool.sim_cpu_s - sim0
+                self.cpu["simulation"] += sim
+                self.cpu["planning"] += cpu1 - cpu0 - (sim if self._local_envs else 0.0)
+                c.env_steps += rs.env_steps
+                c.decisions += rs.decisions
+                if bar is not None:
+                    bar.update(rs.env_steps)
+                self._learn(rs.decisions)
+                self.cpu["learning"] += time.process_time() - cpu1
+                self.after_progress(bar)
+                if done():
+                    break
+
+    def take_round(self, r: RoundResult, bar=None) -> None:
+        """One actor round (process / ray backends) into replay and counters."""
+        take_round(self, r)
+        if bar is not None:
+            bar.update(r.env_steps)
+
+    def after_progress(self, bar=None) -> None:
+        """train.csv row, evaluation and checkpoint when due."""
+        c = self.counters
+        if c.decisions >= self._next_log:
+            self._log_train()
+            self._next_log = c.decisions + self.cfg.log.every_decisions
+        self._due()
+        if bar is not None:
+            self._bar_postfix(bar)
+
+    def make_actors(self):
+        """The self-play actors of the process or ray backend (:mod:`emts.training.parallel`)."""
+        from emts.training.parallel import ProcessActors, actor_seed, net_weights
+
+        cfg, c = self.cfg, self.counters
+        weights = net_weights(self.net)
+        seed_of = lambda i, inc: actor_seed(cfg.seed, i, c.sessions, inc)  # noqa: E731
+        if cfg.backend == "ray":
+            from emts.training.ray_backend import RayActors
+
+            return RayActors(to_dict(cfg), cfg.ray, seed_of, weights, c.learner_steps, self.write_actor_pids)
+        return ProcessActors(to_dict(cfg), cfg.selfplay.actors, seed_of, weights, c.learner_steps,
+                             self.write_actor_pids)
+
+    def write_actor_pids(self, pids: list[int]) -> None:
+        """RUN/actors.json: the self-play actors' process ids (for operators; the fault tests kill one)."""
+        from emts.utils.io import atomic_write_json
+
+        atomic_write_json(self.run_dir / "actors.json", {"backend": self.cfg.backend, "pids": list(pids),
+                                                         "restarts": self.counters.actor_restarts})
+
     def _start_selfplay(self) -> Collector:
         """Self-play (see docs/design.md, "A self-play backend"): envs, the actor, replay hand-off."""
-        self.pool = build.make_pool(self.cfg, self.cfg.selfplay.workers)
+        from emts.training.selfplay import LocalEnvPool
+
+        self.pool = TimedPool(build.make_pool(self.cfg, self.cfg.selfplay.workers))
+        self._local_envs = isinstance(self.pool.pool, LocalEnvPool)  # their CPU is this process's
         seed_limit = build.train_seed_limit(self.cfg)
         collector = Collector(self.pool, self.actor, self.spec, self.cfg.selfplay.groups,
                               lambda: int(self.seed_rng.integers(0, seed_limit)), self._on_trajectory,
@@ -339,6 +409,16 @@ class Trainer:
         bar.set_postfix(post, refresh=False)
 
     def close(self) -> None:
+        if self.actors is not None:
+            try:
+                self.actors.close()
+            finally:
+                self.actors = None
+            from emts.utils.run_info import write_run_info
+
+            # the session's actor restarts (also in train.csv and the checkpoint's counters)
+            write_run_info(self.run_dir, self.cfg, self.cfg.seed, **self._run_info,
+                           actor_restarts=self.counters.actor_restarts)
         if self.collector is not None:
             self.collector.close()
             self.collector = None
@@ -364,12 +444,17 @@ def _sigterm_as_interrupt() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def _with_changes(stored: dict, env_steps: int | None, log: dict | None) -> TrainConfig:
-    """A stored run config (retired options dropped) with a new budget and logging."""
+def _with_changes(stored: dict, env_steps: int | None, log: dict | None, backend: dict | None = None) -> TrainConfig:
+    """A stored run config (retired options dropped) with a new budget, logging and self-play
+    backend (``{"backend": "ray", "ray": {...}}``: how a run is computed, not what it learns)."""
     d = to_dict(from_dict(TrainConfig, without_retired_options(stored)))
     if env_steps is not None:
         d["env_steps"] = int(env_steps)
     d["log"] = {**d["log"], **(log or {})}
+    backend = backend or {}
+    if backend.get("backend"):
+        d["backend"] = backend["backend"]
+    d["ray"] = {**d["ray"], **backend.get("ray", {})}
     return from_dict(TrainConfig, d)
 
 
@@ -377,5 +462,6 @@ def train(cfg: TrainConfig, out: str | Path) -> TrainResult:
     return Trainer.create(cfg, out).run()
 
 
-def resume(run_dir: str | Path, env_steps: int | None = None, log: dict | None = None) -> TrainResult:
-    return Trainer.resume(run_dir, env_steps, log).run()
+def resume(run_dir: str | Path, env_steps: int | None = None, log: dict | None = None,
+           backend: dict | None = None) -> TrainResult:
+    return Trainer.resume(run_dir, env_steps, log, backend).run()

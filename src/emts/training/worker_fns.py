@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from emts.envs.skill import execute_skill
@@ -15,6 +17,7 @@ def step_autoreset(env, actions, next_seed: int | None):
     ``reset_obs`` and ``reset_info`` of the next one, so the reset costs the worker's time, not
     the planner's.
     """
+    cpu0 = time.process_time()  # this worker's CPU in the simulator (emts bench train)
     a = np.asarray(actions)
     if a.ndim == 2:
         s = execute_skill(env, a)
@@ -26,4 +29,5 @@ def step_autoreset(env, actions, next_seed: int | None):
         info = dict(info)
         info["reset_obs"], info["reset_info"] = env.reset(seed=int(next_seed))
         info.pop("skill_rewards", None)
+    info = dict(info, sim_cpu_s=time.process_time() - cpu0)
     return obs, r, term, trunc, info
