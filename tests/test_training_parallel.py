@@ -67,6 +67,14 @@ def _train_rows(run: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _learned(evals: list[dict]) -> bool:
+    """Greedy success from below 0.5 to 1.0. Actors in other processes make a run's episodes
+    depend on timing (not bit-reproducible, unlike --backend serial), so the last evaluation
+    may lose one of its 32 episodes after reaching 1.0: it must stay at 0.9 or more."""
+    rates = [e["success_rate"] for e in evals]
+    return rates[0] < 0.5 and max(rates) == 1.0 and rates[-1] >= 0.9
+
+
 def test_toy_task_learns_with_the_process_backend(tmp_path):
     """Actors in their own processes, the learner here: greedy success from < 0.5 to 1.0, the
     configured replay ratio honoured, policy lag logged and bounded."""
@@ -74,8 +82,7 @@ def test_toy_task_learns_with_the_process_backend(tmp_path):
 
     cfg = toy_config(backend="process")
     res = train(cfg, tmp_path / "run")
-    first, last = res.evals[0], res.evals[-1]
-    assert first["success_rate"] < 0.5 and last["success_rate"] == 1.0, res.evals
+    assert _learned(res.evals), res.evals
     c = res.counters
     lc = cfg.learner
     # every decision after the warm-up owes ratio / batch updates; the learner may trail by the bound only
@@ -236,7 +243,7 @@ def test_ray_cluster_two_actors_learn_the_toy_task_through_an_actor_kill(tmp_pat
     assert c["actor_restarts"] >= 1 and c["env_steps"] >= 16000 and c["env_steps"] > before
     assert json.loads((run / "actors.json").read_text())["pids"][1] != pid
     evals = st["evals"]
-    assert evals[0]["success_rate"] < 0.5 and evals[-1]["success_rate"] == 1.0, evals
+    assert _learned(evals), evals
     rows = _train_rows(run)
     steps = [int(float(r["env_steps"])) for r in rows]
     assert steps == sorted(steps) and int(rows[-1]["actor_restarts"]) >= 1
@@ -249,7 +256,7 @@ def test_toy_task_learns_with_a_local_ray(tmp_path):
     from emts.training.trainer import train
 
     res = train(toy_config(backend="ray"), tmp_path / "run")
-    assert res.evals[0]["success_rate"] < 0.5 and res.evals[-1]["success_rate"] == 1.0, res.evals
+    assert _learned(res.evals), res.evals
 
 
 @pytest.mark.parametrize("backend", ["serial", pytest.param("ray", marks=pytest.mark.slow)])
