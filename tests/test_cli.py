@@ -1,14 +1,8 @@
 import json
-import subprocess
-import sys
 
 import pytest
 
-EMTS = [sys.executable, "-m", "emts.cli"]
-
-
-def run(*args, timeout=300):
-    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout)
+from cli_helpers import run_cli
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -20,7 +14,7 @@ def run(*args, timeout=300):
     (["evaluate", "--scenario", "highway", "--policy", "/no/such/run"], "unknown policy"),
 ])
 def test_bad_input_is_one_line_without_traceback(args, needle):
-    r = run(*args)
+    r = run_cli(*args)
     assert r.returncode != 0
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "ALSA" not in ln]
     assert len(lines) == 1, r.stderr
@@ -29,8 +23,8 @@ def test_bad_input_is_one_line_without_traceback(args, needle):
 
 
 def test_evaluate_json_real_episode(tmp_path):
-    r = run("evaluate", "--scenario", "highway", "--policy", "constant", "--episodes", "1",
-            "--env.time_limit", "20", "--json", "--out", str(tmp_path))
+    r = run_cli("evaluate", "--scenario", "highway", "--policy", "constant", "--episodes", "1",
+                "--env.time_limit", "20", "--json", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for key in ("success_rate", "completion_rate", "crash_rate", "out_of_road_rate", "timeout_rate",

@@ -8,7 +8,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
@@ -17,7 +16,8 @@ import pytest
 
 from emts.cli import main
 
-EMTS = [sys.executable, "-m", "emts.cli"]
+from cli_helpers import EMTS
+
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "configs" / "experiments" / "paper.yaml"
 

@@ -7,26 +7,15 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from emts.errors import UserError
 
-EMTS = [sys.executable, "-m", "emts.cli"]
+from cli_helpers import run_cli, one_line_error
+
 DATASET_ID = "emts/highway-expert-aggressive-v0"
-
-
-def run_cli(*args, timeout=400):
-    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout)
-
-
-def one_line_error(stderr: str) -> str:
-    lines = [ln for ln in stderr.splitlines() if ln.strip() and "ALSA" not in ln]
-    assert len(lines) == 1 and "Traceback" not in stderr, stderr
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -5,25 +5,13 @@ puts decoded trajectories where the car goes; bad input gets one-line errors and
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from tests.test_api import untrained_highway_checkpoint
 
-EMTS = [sys.executable, "-m", "emts.cli"]
-
-
-def run_cli(*args, timeout=400):
-    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout)
-
-
-def one_line_error(stderr: str) -> str:
-    lines = [ln for ln in stderr.splitlines() if ln.strip() and "ALSA" not in ln]
-    assert len(lines) == 1 and "Traceback" not in stderr, stderr
-    return lines[0]
+from cli_helpers import run_cli, one_line_error
 
 
 def test_render_expert_aggressive_writes_a_gif(tmp_path):

@@ -22,7 +22,8 @@ from emts.config import from_dict
 from emts.training.config import TrainConfig
 from emts.training.presets import merge, preset_for
 
-EMTS = [sys.executable, "-m", "emts.cli"]
+from cli_helpers import EMTS
+
 RAY = Path(sys.executable).with_name("ray")
 
 

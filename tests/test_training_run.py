@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,22 +18,12 @@ from emts.errors import UserError
 from emts.training.config import TrainConfig
 from emts.training.presets import merge, preset_for
 
-EMTS = [sys.executable, "-m", "emts.cli"]
+from cli_helpers import EMTS, run_cli, one_line_error
 
 
 def toy_config(algo: str = "emts", **over) -> TrainConfig:
     return from_dict(TrainConfig, merge(merge(preset_for(algo, "toy"), {"algo": algo, "scenario": "toy",
                                                                         "log": {"progress": False}}), over))
-
-
-def run_cli(*args, timeout=300, **kw):
-    return subprocess.run([*EMTS, *args], capture_output=True, text=True, timeout=timeout, **kw)
-
-
-def one_line_error(stderr: str) -> str:
-    lines = [ln for ln in stderr.splitlines() if ln.strip() and "ALSA" not in ln and not ln.startswith("emts: note")]
-    assert len(lines) == 1 and "Traceback" not in stderr, stderr
-    return lines[0]
 
 
 def test_emts_learns_the_toy_task(tmp_path):
