@@ -34,3 +34,34 @@ def test_trainer_processes_flush_denormals(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert out.stdout.split()[-1] == "True", out.stdout + out.stderr
+
+
+def test_conv_bf16_setting_resolves():
+    from emts.utils.torchsetup import native_bf16, resolve_conv_bf16
+
+    assert resolve_conv_bf16("on") is True and resolve_conv_bf16("off") is False
+    assert resolve_conv_bf16("auto") is native_bf16()
+
+
+def test_bf16_convolutions_match_float32_to_bf16_rounding_and_train():
+    """The representation with bf16 convolutions agrees with float32 to bf16's ~3 significant
+    digits (a wrong cast or a dropped layer would not), gives float32 states, and its gradients
+    reach the convolution weights."""
+    import torch
+
+    from emts.networks.muzero import MuZeroNet, NetworkConfig
+
+    torch.manual_seed(0)
+    net = MuZeroNet(NetworkConfig(hidden_channels=16, state_dim=32, hidden_dim=32))
+    obs = torch.randint(0, 256, (4, 5, 84, 84), dtype=torch.uint8)
+    ref = net.represent(obs)
+    net.conv_bf16 = True
+    low = net.represent(obs)
+    assert low.dtype == torch.float32 and low.shape == ref.shape
+    # layer-normed states (unit variance): bf16 rounding of the conv features moves them by ~1e-2
+    err = float((low - ref).abs().max())
+    assert 0.0 < err < 0.1, err
+    low.pow(2).sum().backward()
+    first_conv = net.repr_conv[0].weight
+    assert first_conv.grad is not None and first_conv.grad.dtype == torch.float32
+    assert float(first_conv.grad.abs().sum()) > 0.0

@@ -185,6 +185,10 @@ class MuZeroNet(nn.Module):
         # channels-last weights: oneDNN's CPU convolutions run ~1.4x faster forward + backward at
         # batch 64 (measured; the outputs agree to float rounding). Checkpoints store contiguous copies.
         self.repr_conv.to(memory_format=torch.channels_last)
+        # bfloat16 autocast of these convolutions (runtime numerics, not part of the checkpoint):
+        # where the CPU has native bf16 (AMX / AVX-512 BF16) a learner update at batch 64 takes
+        # about half the time; set by emts.training.build.new_network from TrainConfig.conv_bf16.
+        self.conv_bf16 = False
         lh, lw = cfg.latent_hw
         self.repr_fc = nn.Linear(c * lh * lw + sum(n for flag, _, n, _ in EXTRA_INPUTS if getattr(cfg, flag)), s)
 
@@ -288,7 +292,13 @@ class MuZeroNet(nn.Module):
                              f"(channels-first, {cfg.frame_stack} stacked frame(s)), got {tuple(obs.shape)}")
         dtype = self.repr_fc.weight.dtype
         x = obs.to(dtype).mul_(1.0 / 255.0) if obs.dtype == torch.uint8 else obs.to(dtype)
-        parts = [self.repr_conv(x).flatten(1)]
+        if self.conv_bf16 and x.device.type == "cpu":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                features = self.repr_conv(x)
+            features = features.to(dtype)
+        else:
+            features = self.repr_conv(x)
+        parts = [features.flatten(1)]
         for flag, name, _, features in EXTRA_INPUTS:
             if getattr(cfg, flag):
                 value = getattr(observation, name)

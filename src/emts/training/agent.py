@@ -120,7 +120,7 @@ def load_trained_agent(path: str | Path, overrides: dict | None = None) -> Train
     from emts.training import build
     from emts.training.actor import ActParams, Actor, search_settings
     from emts.training.config import TrainConfig, without_retired_options
-    from emts.utils.torchsetup import setup_torch
+    from emts.utils.torchsetup import resolve_conv_bf16, setup_torch
 
     setup_torch(1)
     ckpt = _checkpoint_dir(Path(path))
@@ -136,6 +136,7 @@ def load_trained_agent(path: str | Path, overrides: dict | None = None) -> Train
         cfg = from_dict(TrainConfig, merge(to_dict(cfg), overrides))
     parts = build.build_parts(cfg)
     net = MuZeroNet.load(ckpt / "model.safetensors", expected=parts.network_config).eval()
+    net.conv_bf16 = resolve_conv_bf16(cfg.conv_bf16)
     actor = Actor(net, parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
     steps = int(state["counters"]["env_steps"])
     params = ActParams(root=build.root_params(cfg, steps), temperature=0.0, noise=False)

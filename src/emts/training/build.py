@@ -93,5 +93,9 @@ def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:
 def new_network(cfg: TrainConfig, parts: Parts, seed: int) -> MuZeroNet:
     import torch
 
+    from emts.utils.torchsetup import resolve_conv_bf16
+
     torch.manual_seed(int(seed))
-    return MuZeroNet(parts.network_config)
+    net = MuZeroNet(parts.network_config)
+    net.conv_bf16 = resolve_conv_bf16(cfg.conv_bf16)
+    return net

@@ -54,7 +54,8 @@ def load_train_config(args, *, algo: str | None = None, scenario: str | None = N
     data = with_presets(yaml_data, algo, scenario)
     for o in overrides_from_args(args, ""):
         _set_nested(data, *parse_override(o))
-    for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads"), ("backend", "backend")):
+    for key, attr in (("env_steps", "env_steps"), ("seed", "seed"), ("threads", "threads"), ("backend", "backend"),
+                      ("conv_bf16", "conv_bf16")):
         if getattr(args, attr, None) is not None:
             data[key] = getattr(args, attr)
     return from_dict(TrainConfig, data)
@@ -65,7 +66,7 @@ def cmd_train(args) -> int:
 
     if args.resume:
         extra = [k for k in vars(args) if k.startswith("cfg::") and not k.startswith(("cfg::log.", "cfg::ray."))] + [
-            n for n in ("algo", "scenario", "config_file", "seed", "threads") if getattr(args, n, None) is not None]
+            n for n in ("algo", "scenario", "config_file", "seed", "threads", "conv_bf16") if getattr(args, n, None) is not None]
         if extra or args.out:
             raise UserError("--resume continues a run with its own config; only --env-steps, --log.*, --backend and "
                             "--ray.* may be given with it")
@@ -101,6 +102,8 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="run directory (default runs/ALGO_SCENARIO_seedS)")
     p.add_argument("--seed", type=int, default=None, help="run seed")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    p.add_argument("--conv-bf16", dest="conv_bf16", choices=("auto", "on", "off"), default=None,
+                   help="bfloat16 convolutions in the representation (default auto: on where the CPU runs bf16 natively)")
     p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="self-play beside the learner: process (default; actor processes), ray (Ray actors; "
                         "--ray.address, --ray.actors), serial (one process, in turn; the baseline)")
@@ -187,6 +190,8 @@ def register_bench(bench) -> None:
     p.add_argument("--scenario", default=None)
     p.add_argument("--backend", choices=BACKENDS, default=None, help="process (default), ray or serial")
     p.add_argument("--steps", type=int, default=6000, help="timed env steps (after the warm-up)")
+    p.add_argument("--conv-bf16", dest="conv_bf16", choices=("auto", "on", "off"), default=None,
+                   help="bfloat16 convolutions in the representation (default auto: on where the CPU runs bf16 natively)")
     p.add_argument("--json", action="store_true")
     p.__class__ = _LazyFlagsParser  # --section.key flags, e.g. --selfplay.workers 2
     p.set_defaults(func=cmd_bench_train)

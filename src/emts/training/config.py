@@ -231,6 +231,9 @@ class TrainConfig:
     env_steps: int = param(1_000_000, "environment steps to train for (paper: 1 M)", low=1)
     seed: int = param(0, "run seed (network init, sampling, training seeds)", low=0)
     threads: int = param(1, "torch threads in the main process", low=1, high=64)
+    conv_bf16: str = param("auto", "bfloat16 autocast for the representation's convolutions (learner and planner): auto "
+                           "(on where the CPU runs bf16 natively: AMX or AVX-512 BF16, about 2x faster learner "
+                           "updates), on, off (float32)", choices=("auto", "on", "off"))
     backend: str = param("process", "self-play beside the learner: process (actor processes on this machine), "
                          "ray (Ray actors, --ray.*), serial (one process, self-play and learning in turn)",
                          choices=("process", "ray", "serial"))

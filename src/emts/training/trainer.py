@@ -282,7 +282,8 @@ class Trainer:
         self._steps0 = c.env_steps
         self._run_info = dict(algo=cfg.algo, components=self.component_names(), session=c.sessions,
                               resumed_from_env_steps=c.env_steps if c.sessions > 1 else None,
-                              replay_bytes_per_decision=self.replay.bytes_per_decision(), backend=cfg.backend)
+                              replay_bytes_per_decision=self.replay.bytes_per_decision(), backend=cfg.backend,
+                              conv_bf16=self.net.conv_bf16)
         write_run_info(self.run_dir, cfg, cfg.seed, **self._run_info, actor_restarts=c.actor_restarts)
         self.logs.open(c.env_steps, evaluated=c.last_eval_steps >= 0)
 

@@ -16,3 +16,21 @@ def setup_torch(threads: int = 1) -> None:
 
     torch.set_num_threads(int(threads))
     torch.set_flush_denormal(True)
+
+
+def native_bf16() -> bool:
+    """Whether this CPU runs bfloat16 convolutions natively (oneDNN with AVX-512 BF16 or AMX);
+    elsewhere bf16 autocast is emulated and slower than float32."""
+    import torch
+
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_conv_bf16(setting: str) -> bool:
+    """``auto`` | ``on`` | ``off`` -> whether the representation's convolutions run in bf16."""
+    if setting == "auto":
+        return native_bf16()
+    return setting == "on"
