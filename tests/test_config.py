@@ -92,6 +92,21 @@ def test_shipped_training_configs_load(path):
     assert cfg.env_steps >= 1 and cfg.algo in path.read_text()
 
 
+@pytest.mark.parametrize("path", _train_configs(), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_evaluate_reads_the_same_env_as_train_from_a_training_config(path):
+    """`emts evaluate --config C` drives the env that `emts train --config C` trains in, also
+    where the env settings come from the file's base (configs/demo.yaml: `base: demo`)."""
+    from types import SimpleNamespace
+
+    from emts.evaluation.cli import load_env_config
+    from emts.training.cli import load_train_config
+
+    train_env = load_train_config(SimpleNamespace(config_file=str(path))).env
+    env = load_env_config(SimpleNamespace(config_file=str(path)), train_env.scenario)
+    for key in ("traffic_density", "min_mean_speed_kmh", "time_limit", "protocol", "reward"):
+        assert getattr(env, key) == getattr(train_env, key), (path.name, key)
+
+
 def test_comparison_configs_share_the_budget_and_learning_compute():
     """configs/compare/: one env-step budget, eval schedule and learner updates per env step."""
     from types import SimpleNamespace

@@ -7,14 +7,16 @@ from pathlib import Path
 
 
 def load_env_config(args, scenario: str | None = None):
-    """EnvConfig from ``--config`` (its ``env`` section), ``--env.*`` flags and ``--scenario``."""
-    from emts.config import from_dict, overrides_from_args, parse_override, read_yaml, _set_nested
+    """EnvConfig from ``--config`` (its ``env`` section, after the file's ``base``), ``--env.*``
+    flags and ``--scenario``."""
+    from emts.config import from_dict, overrides_from_args, parse_override, _set_nested
     from emts.envs.config import EnvConfig
     from emts.envs.scenarios import check_scenario
+    from emts.training.presets import read_config_file
 
     data = {}
     if getattr(args, "config_file", None):
-        data = dict(read_yaml(args.config_file).get("env", {}))
+        data = dict(read_config_file(args.config_file).get("env", {}))
     for o in overrides_from_args(args, "env."):
         _set_nested(data, *parse_override(o))
     if scenario is not None:
