@@ -260,7 +260,7 @@ def test_toy_task_learns_with_a_local_ray(tmp_path):
     assert _learned(res.evals), res.evals
 
 
-@pytest.mark.parametrize("backend", ["serial", pytest.param("ray", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("backend", ["serial", "ray"])
 def test_metadrive_highway_smoke_run_on_each_backend(tmp_path, backend):
     """The process backend's MetaDrive smoke run is tests/test_training_run.py's (the default)."""
     if backend == "ray":
