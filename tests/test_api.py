@@ -162,3 +162,27 @@ def test_import_emts_stays_light():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False False"
+
+
+def _shipped_agents() -> list[str]:
+    from emts.api import PRETRAINED_DIR
+
+    return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / "model.safetensors").is_file()) \
+        if PRETRAINED_DIR.is_dir() else []
+
+
+@pytest.mark.parametrize("scenario", _shipped_agents() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="no agent ships in src/emts/assets/agents/ yet"))])
+def test_every_shipped_agent_drives_through_the_cli(tmp_path, scenario):
+    """`emts evaluate --scenario S --policy pretrained:S` from the installed package, on the
+    protocol the agent trained on, a short real episode with its search."""
+    state = json.loads((Path(__file__).resolve().parents[1] / "src" / "emts" / "assets" / "agents" / scenario
+                        / "state.json").read_text())
+    protocol = state["config"]["env"]["protocol"]
+    r = subprocess.run([sys.executable, "-m", "emts.cli", "evaluate", "--scenario", scenario, "--policy",
+                        f"pretrained:{scenario}", "--episodes", "1", "--env.protocol", protocol,
+                        "--env.time_limit", "30", "--json", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 1 and out["policy"] == f"pretrained:{scenario}" and out["env_steps"] > 0

@@ -75,3 +75,16 @@ def test_shipped_sets_exist_and_load(protocol):
 
     ens = ExpertEnsemble.load([str(p) for p in shipped_encoder_paths(protocol, "highway")])
     assert ens.names == list(DEFAULT_EXPERTS)
+
+
+@pytest.mark.parametrize("protocol", ["paper", "strict"])
+def test_the_follower_keeps_its_lane_under_every_protocol(protocol):
+    """The time-limit probe: the same lane keeper everywhere, with voluntary lane changes off."""
+    from emts.experts.drivers import BUILTIN_DRIVERS, make_driver
+
+    d = make_driver("follower")
+    d.policy_cls = _Policy  # resolve the class attributes without a MetaDrive vehicle
+    d.reset(SimpleNamespace(cfg=SimpleNamespace(protocol=protocol), vehicle=None), 0)
+    assert "follower" in BUILTIN_DRIVERS
+    assert d.policy.LANE_CHANGE_FREQ >= 10 ** 9 and d.policy.LANE_CHANGE_SPEED_INCREASE >= 1000
+    assert d.policy.NORMAL_SPEED >= 40  # brisk: it is held back only by the car ahead

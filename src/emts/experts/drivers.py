@@ -115,7 +115,11 @@ PAPER_STYLE_CHANGES: dict[str, dict] = {
 #: The three demonstrators of the shipped encoders; ``expert-ppo`` (MetaDrive's PPO expert,
 #: deterministic) is available as a driver too, but crashes in most roundabout episodes.
 EXPERTS = ("expert-normal", "expert-aggressive", "expert-cruise")
-BUILTIN_DRIVERS = ("idm", "ppo-expert", "random", "constant") + EXPERTS + ("expert-ppo",)
+#: A probe, not a demonstrator: a brisk lane keeper that never changes lanes voluntarily (strict
+#: ``expert-cruise``'s style under every protocol), so it only follows what is ahead in its lane.
+#: Whether it meets a scenario's time limit says whether the limit asks for overtaking.
+FOLLOWER_STYLE: dict = dict(EXPERT_STYLES["expert-cruise"])
+BUILTIN_DRIVERS = ("idm", "ppo-expert", "random", "constant") + EXPERTS + ("expert-ppo", "follower")
 
 
 def make_driver(name: str) -> Driver:
@@ -135,6 +139,10 @@ def make_driver(name: str) -> Driver:
         from emts.experts.policies import StyledIDMPolicy
 
         return MetaDrivePolicyDriver(name, StyledIDMPolicy, {"paper": PAPER_STYLE_CHANGES[name]}, **EXPERT_STYLES[name])
+    if name == "follower":
+        from emts.experts.policies import StyledIDMPolicy
+
+        return MetaDrivePolicyDriver(name, StyledIDMPolicy, **FOLLOWER_STYLE)
     if name == "expert-ppo":
         from emts.experts.policies import DeterministicExpertPolicy
 
