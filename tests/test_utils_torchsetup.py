@@ -59,7 +59,7 @@ def test_bf16_convolutions_match_float32_to_bf16_rounding_and_train():
     low = net.represent(obs)
     assert low.dtype == torch.float32 and low.shape == ref.shape
     # layer-normed states (unit variance): bf16 rounding of the conv features moves them by ~1e-2
-    err = float((low - ref).abs().max())
+    err = float((low - ref).detach().abs().max())
     assert 0.0 < err < 0.1, err
     low.pow(2).sum().backward()
     first_conv = net.repr_conv[0].weight
