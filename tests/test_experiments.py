@@ -294,6 +294,11 @@ def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path
     err = capsys.readouterr().err
     assert err.count("not started: needs about 2 h (hours_per_cell), 1.00 h left") == 2, err
     assert not (tmp_path / "runs").exists()
+    # --start-partial starts it anyway (here it even finishes: the sizing is only an estimate)
+    assert main(["experiment", "run", str(grid), "--max-hours", "1", "--start-partial", "--cells", "toy/emts/seed0",
+                 "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]) == 0
+    assert "not started" not in capsys.readouterr().err
+    assert (tmp_path / "results" / "toy" / "emts" / "seed0" / "eval.csv").is_file()
 
 
 def test_final_evaluation_env_is_the_cells_env_with_its_settings(tmp_path, capsys):

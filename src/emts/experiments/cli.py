@@ -27,7 +27,8 @@ def cmd_run(args) -> int:
     grid = load_grid(args.grid)
     cells = grid.select(args.cells)
     deadline = time.time() + 3600.0 * args.max_hours if args.max_hours is not None else None
-    outcomes = Runner(grid, _layout(args, grid), deadline, grace_s=args.grace_s).run(cells)
+    outcomes = Runner(grid, _layout(args, grid), deadline, grace_s=args.grace_s,
+                      start_partial=args.start_partial).run(cells)
     counts: dict[str, int] = {}
     for o in outcomes:
         counts[o.outcome] = counts.get(o.outcome, 0) + 1
@@ -111,6 +112,9 @@ def register(sub) -> None:
                         "e.g. 'highway/*' or '*/emts/seed0'")
     r.add_argument("--max-hours", dest="max_hours", type=float, default=None, metavar="H",
                    help="stop cleanly after H hours (the running cell checkpoints and resumes next time)")
+    r.add_argument("--start-partial", dest="start_partial", action="store_true",
+                   help="start a missing cell even when its hours_per_cell exceed the time left: it stops partial "
+                        "and resumes next time, so its checkpoints under --runs must survive until then")
     r.add_argument("--grace-s", dest="grace_s", type=float, default=600.0, help=argparse.SUPPRESS)  # tests: seconds between SIGTERM and SIGKILL
     r.set_defaults(func=cmd_run)
     s = esub.add_parser("status", help="every cell: done / partial / missing, env steps, last evaluation")

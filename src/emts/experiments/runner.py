@@ -102,8 +102,10 @@ def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
 
 
 class Runner:
-    def __init__(self, grid: Grid, layout: Layout, deadline: float | None, grace_s: float = 600.0, log=None):
+    def __init__(self, grid: Grid, layout: Layout, deadline: float | None, grace_s: float = 600.0, log=None,
+                 start_partial: bool = False):
         self.grid = grid
+        self.start_partial = start_partial  # start cells that cannot finish by the deadline
         self.layout = layout
         self.deadline = deadline
         self.grace_s = grace_s
@@ -143,7 +145,8 @@ class Runner:
                 outcomes += [CellOutcome(c, "skipped", states[c.id].env_steps, "time limit") for c in todo[i:]]
                 break
             st = states[cell.id]
-            if st.checkpoint_env_steps < 0 and cell.hours is not None and cell.hours * 3600.0 > self.time_left():
+            if (not self.start_partial and st.checkpoint_env_steps < 0 and cell.hours is not None
+                    and cell.hours * 3600.0 > self.time_left()):
                 # a cell started from 0 must finish in this working period: runs/ may not outlive it
                 note = f"needs about {cell.hours:g} h (hours_per_cell), {self.time_left() / 3600:.2f} h left"
                 self.log(f"[{i + 1}/{len(todo)}] {cell.id}: not started: {note}")
