@@ -286,6 +286,45 @@ def test_reference_drivers_drive_the_seeds_and_env_of_the_cells_evaluation(tmp_p
     assert "toy task has no reference drivers" in capsys.readouterr().err
 
 
+def test_references_drive_the_cells_encoders_and_the_protocols_on_every_evaluation_env(tmp_path, monkeypatch):
+    """The default drivers are the built-in ones, the encoders that guide the EMTS cells and the
+    protocol's shipped set; each is evaluated on the cells' seeds and on every final evaluation."""
+    from emts.evaluation import evaluate as evaluate_module
+    from emts.experiments.grid import final_env, load_grid
+    from emts.experiments.references import default_policies, reference_env, write_references
+    from emts.experiments.state import Layout
+    from emts.experts.drivers import EXPERTS
+
+    grid = load_grid(write_grid(tmp_path, """\
+        env_steps: 1000
+        scenarios: [highway]
+        held_equal: {eval: {episodes: 3}, env: {protocol: paper}}
+        final_evaluations: {heldout_maps: {maps: heldout}}
+        algorithms: {muzero: {}, emts: {env_steps_per_decision: 10}}
+        """))
+    policies = default_policies(grid, "highway")
+    labels = [p.split("/assets/experts/")[-1] for p in policies]
+    assert labels == list(EXPERTS) + [f"{s}/{e}.safetensors" for s in ("dagger", "paper")
+                                      for e in ("expert-normal", "expert-aggressive", "expert-cruise")]
+    calls = []
+
+    def fake_evaluate(req):
+        calls.append((req.env, req.policy, req.episodes))
+        return {"success_rate": 0.5, "completion_rate": 0.75, "episodes": req.episodes}, []
+
+    monkeypatch.setattr(evaluate_module, "evaluate", fake_evaluate)
+    out = write_references(grid, Layout(tmp_path / "results", tmp_path / "runs"), "highway", policies[-2:])
+    env, _ = reference_env(grid, "highway")
+    cell = next(c for c in grid.cells() if c.algo == "emts")
+    assert [c[0] for c in calls] == [env, env] + [final_env(grid, cell, "heldout_maps")] * 2
+    assert {c[2] for c in calls} == {3}
+    rows = json.loads(out.read_text())["references"]
+    assert [(r["policy"], r["maps"], r.get("evaluation")) for r in rows] == [
+        ("encoder:paper/expert-aggressive", "paper", None), ("encoder:paper/expert-cruise", "paper", None),
+        ("encoder:paper/expert-aggressive", "heldout", "heldout_maps"),
+        ("encoder:paper/expert-cruise", "heldout", "heldout_maps")]
+
+
 def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path, capsys):
     grid = write_grid(tmp_path, TOY_GRID.format(budget=3000).replace("emts: {env_steps_per_decision: 10}",
                                                                      "emts: {env_steps_per_decision: 10, hours_per_cell: 2}"))

@@ -139,6 +139,8 @@ class Reference(NamedTuple):
     success_rate: float
     completion_rate: float
     source: str
+    evaluation: str = ""  # "" on the cells' evaluation seeds; else the grid's final evaluation (e.g. heldout_maps)
+    maps: str = ""  # the map set of those seeds (paper, heldout), where known
 
 
 BAND = "min-max over seeds"
@@ -174,7 +176,8 @@ def load_references(paths: list[str]) -> list[Reference]:
         for r in _reference_rows(obj, f):
             try:
                 out.append(Reference(str(r["scenario"]), str(r["policy"]), int(r.get("episodes", 0)),
-                                     float(r["success_rate"]), float(r["completion_rate"]), str(f)))
+                                     float(r["success_rate"]), float(r["completion_rate"]), str(f),
+                                     str(r.get("evaluation", "")), str(r.get("maps", ""))))
             except (KeyError, TypeError, ValueError):
                 raise UserError(f"reference file {f}: each summary needs scenario, policy, success_rate and "
                                 "completion_rate") from None
@@ -201,7 +204,7 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
     fig, axes = plt.subplots(len(METRICS), len(scenarios), figsize=(4.2 * len(scenarios), 3.2 * len(METRICS)),
                              squeeze=False, sharex="col")
     for j, scenario in enumerate(scenarios):
-        refs = [r for r in references if r.scenario == scenario]
+        refs = [r for r in references if r.scenario == scenario and not r.evaluation]  # the curves' seeds only
         best_ref = max(refs, key=lambda r: (r.success_rate, r.completion_rate)) if refs else None
         for i, (metric, label) in enumerate(METRICS):
             ax = axes[i][j]
@@ -270,8 +273,9 @@ def summary_table(curves: list[Curve], references: list[Reference] = ()) -> list
                 row[f"{what}_{metric}"] = float(np.mean(vals))
                 row[f"{what}_{metric}_range"] = [min(vals), max(vals)]
         rows.append(row)
-    for r in sorted(references, key=lambda r: (r.scenario, r.policy)):
+    for r in sorted(references, key=lambda r: (r.scenario, r.evaluation, r.policy)):
         rows.append({"kind": "reference", "scenario": r.scenario, "algo": r.policy, "runs": 1, "episodes": r.episodes,
+                     "evaluation": r.evaluation, "maps": r.maps,
                      "peak_success_rate": r.success_rate, "final_success_rate": r.success_rate,
                      "peak_completion_rate": r.completion_rate, "final_completion_rate": r.completion_rate,
                      "source": r.source})
@@ -332,10 +336,12 @@ def markdown_table(rows: list[dict]) -> str:
                   f"{r['completion_rate']:.2f} |" for r in finals]
     refs = [r for r in rows if r.get("kind") == "reference"]
     if refs:
-        lines += ["", "Drivers alone on the same evaluation seeds (experts and encoders, no search, no learning):", "",
-                  "| scenario | driver | episodes | success | completion |", "| --- | --- | --- | --- | --- |"]
-        lines += [f"| {r['scenario']} | {r['algo']} | {r['episodes']} | {r['final_success_rate']:.2f} | "
-                  f"{r['final_completion_rate']:.2f} |" for r in refs]
+        lines += ["", "Drivers alone (experts and encoders, no search, no learning) on the cells' evaluation seeds "
+                      "and on the final evaluations' envs:", "",
+                  "| scenario | driver | evaluation | maps | episodes | success | completion |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {r['scenario']} | {r['algo']} | {r.get('evaluation') or 'curves'} | {r.get('maps') or '-'} | "
+                  f"{r['episodes']} | {r['final_success_rate']:.2f} | {r['final_completion_rate']:.2f} |" for r in refs]
     return "\n".join(lines)
 
 

@@ -87,7 +87,8 @@ def cmd_references(args) -> int:
     layout = _layout(args, grid)
     scenarios = [args.scenario] if args.scenario else [s for s in grid.scenarios if s != "toy"]
     for s in scenarios:
-        out = write_references(grid, layout, s, args.policies or default_policies(), args.workers)
+        out = write_references(grid, layout, s, args.policies or default_policies(grid, s), args.workers,
+                               finals=not args.no_finals)
         sys.stdout.write(f"wrote {out}\n")
     return 0
 
@@ -136,6 +137,9 @@ def register(sub) -> None:
     _common(f)
     f.add_argument("--scenario", default=None, help="one scenario (default: every scenario of the grid)")
     f.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
-                   help="drivers (default: the built-in experts and the shipped encoders)")
+                   help="drivers (default: the built-in drivers, the encoders of the scenario's EMTS cells and the "
+                        "protocol's shipped encoders)")
+    f.add_argument("--no-finals", dest="no_finals", action="store_true",
+                   help="only the cells' evaluation seeds, not the grid's final evaluations (held-out maps)")
     f.add_argument("--workers", type=int, default=2, help="parallel worker processes")
     f.set_defaults(func=cmd_references)
