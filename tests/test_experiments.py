@@ -304,7 +304,7 @@ def test_references_drive_the_cells_encoders_and_the_protocols_on_every_evaluati
         """))
     policies = default_policies(grid, "highway")
     labels = [p.split("/assets/experts/")[-1] for p in policies]
-    assert labels == list(EXPERTS) + [f"{s}/{e}.safetensors" for s in ("dagger", "paper")
+    assert labels == list(EXPERTS) + ["follower"] + [f"{s}/{e}.safetensors" for s in ("dagger", "paper")
                                       for e in ("expert-normal", "expert-aggressive", "expert-cruise")]
     calls = []
 

@@ -29,8 +29,9 @@ def _reference_cell(grid: Grid, scenario: str):
 
 
 def default_policies(grid: Grid, scenario: str) -> list[str]:
-    """The built-in drivers, the encoders that guide the scenario's EMTS cells, and the shipped
-    encoders of the scenario's protocol (each once)."""
+    """The three demonstrators, ``follower`` (does the time limit ask for overtaking?), the
+    encoders that guide the scenario's EMTS cells and the shipped encoders of the scenario's
+    protocol (each once)."""
     from emts.experts.drivers import EXPERTS
     from emts.experts.encoder import shipped_encoder_paths
     from emts.training.components import resolve_package_path
@@ -40,7 +41,7 @@ def default_policies(grid: Grid, scenario: str) -> list[str]:
     encoders = [resolve_package_path(p) for p in cfg.experts.encoders] if cfg.algo == "emts" else []
     encoders += list(shipped_encoder_paths(env.protocol, scenario))
     unique = list(dict.fromkeys(p.resolve() for p in encoders))
-    return list(EXPERTS) + [f"encoder:{p}" for p in unique]
+    return list(EXPERTS) + ["follower"] + [f"encoder:{p}" for p in unique]
 
 
 def policy_label(policy: str) -> str:
