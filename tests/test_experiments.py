@@ -340,6 +340,36 @@ def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path
     assert (tmp_path / "results" / "toy" / "emts" / "seed0" / "eval.csv").is_file()
 
 
+def test_a_cell_stopped_after_its_last_checkpoint_but_before_its_last_evaluation_gets_it(tmp_path, capsys):
+    """The trainer checkpoints at the budget, then evaluates: a stop in between (the time limit here)
+    leaves a checkpoint at the budget without its evaluation. The next run resumes into that
+    evaluation instead of exporting the cell as done without it."""
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=2000))
+    args = ["experiment", "run", str(grid), "--cells", "toy/emts/seed0", "--results", str(tmp_path / "results"),
+            "--runs", str(tmp_path / "runs")]
+    assert main(args) == 0
+    run, res = tmp_path / "runs" / "toy" / "emts" / "seed0", tmp_path / "results" / "toy" / "emts" / "seed0"
+    full = (res / "eval.csv").read_text().splitlines()
+    # undo the last evaluation: in the checkpoint, the run's log and the committed curve
+    from emts.training.checkpoint import latest_checkpoint
+
+    state_file = latest_checkpoint(run) / "state.json"
+    state = json.loads(state_file.read_text())
+    budget_steps = state["counters"]["env_steps"]
+    assert state["counters"]["last_eval_steps"] == budget_steps >= 2000
+    state["evals"] = state["evals"][:-1]
+    state["counters"]["last_eval_steps"] = state["evals"][-1]["env_steps"]
+    state_file.write_text(json.dumps(state))
+    for f in (run / "eval.csv", res / "eval.csv"):
+        f.write_text("\n".join(f.read_text().splitlines()[:-1]) + "\n")
+    capsys.readouterr()
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert f"resuming at {budget_steps}" in err and "trained before" not in err, err
+    again = (res / "eval.csv").read_text().splitlines()
+    assert len(again) == len(full) and again[-1].split(",")[0] == str(budget_steps)
+
+
 def test_final_evaluation_env_is_the_cells_env_with_its_settings(tmp_path, capsys):
     from emts.experiments.grid import final_env, load_grid, train_config
     from emts.training import build

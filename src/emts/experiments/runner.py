@@ -172,11 +172,13 @@ class Runner:
         if not resume:  # nothing to continue: a fresh run (emts train rewrites config.json and the logs)
             shutil.rmtree(run_dir / BEST_DIR, ignore_errors=True)
         start_steps = max(st.checkpoint_env_steps, 0)
-        if st.checkpoint_env_steps >= cell.env_steps:  # trained, not exported yet
+        if st.checkpoint_env_steps >= cell.env_steps and st.checkpoint_evaluated:  # trained, not exported yet
             update_best(run_dir)
             export_cell(cell, self.layout)
             self.log(f"{tag} {cell.id}: trained before; exported its results")
+            self.final_evaluations(cell, tag)
             return CellOutcome(cell, "done", st.checkpoint_env_steps, "exported")
+        # at the budget but stopped before its last evaluation: the trainer resumes into that evaluation
         if resume:
             self.log(f"{tag} {cell.id}: resuming at {start_steps} of {cell.env_steps} env steps")
         elif st.committed_env_steps >= 0:

@@ -47,6 +47,7 @@ class CellState:
     checkpoint_env_steps: int  # latest checkpoint in runs/ (-1: none)
     last_eval: dict
     config_changed: tuple[str, ...]  # settings the grid now gives differently from the committed run's
+    checkpoint_evaluated: bool = False  # the latest checkpoint's network was evaluated at its env steps
 
     def to_json(self, layout: Layout) -> dict:
         return {"algo": self.cell.algo, "scenario": self.cell.scenario, "seed": self.cell.seed, "state": self.state,
@@ -148,4 +149,5 @@ def cell_state(cell: Cell, layout: Layout, expected_config: dict | None = None) 
             old = st.get("config")
         if old is not None:
             changed = tuple(config_changes(old, expected_config))
-    return CellState(cell, state, max(c_steps, k_steps, 0), c_steps, k_steps, dict(last), changed)
+    evaluated = bool(st) and int(st["counters"].get("last_eval_steps", -1)) == k_steps
+    return CellState(cell, state, max(c_steps, k_steps, 0), c_steps, k_steps, dict(last), changed, evaluated)
