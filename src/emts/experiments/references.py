@@ -16,9 +16,6 @@ from emts.experiments.grid import Grid, train_config
 from emts.experiments.state import Layout
 from emts.utils.io import atomic_write_json
 
-ASSETS = Path(__file__).resolve().parents[1] / "assets" / "experts"
-
-
 def _reference_cell(grid: Grid, scenario: str):
     cells = [c for c in grid.cells() if c.scenario == scenario]
     if not cells:
