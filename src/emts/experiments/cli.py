@@ -137,8 +137,8 @@ def register(sub) -> None:
     _common(f)
     f.add_argument("--scenario", default=None, help="one scenario (default: every scenario of the grid)")
     f.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
-                   help="drivers (default: the built-in drivers, the encoders of the scenario's EMTS cells and the "
-                        "protocol's shipped encoders)")
+                   help="drivers (default: the three demonstrators, follower, the encoders of the scenario's EMTS cells "
+                        "and the protocol's shipped encoders)")
     f.add_argument("--no-finals", dest="no_finals", action="store_true",
                    help="only the cells' evaluation seeds, not the grid's final evaluations (held-out maps)")
     f.add_argument("--workers", type=int, default=2, help="parallel worker processes")
