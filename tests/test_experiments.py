@@ -324,6 +324,32 @@ def test_references_drive_the_cells_encoders_and_the_protocols_on_every_evaluati
         ("encoder:paper/expert-aggressive", "heldout", "heldout_maps"),
         ("encoder:paper/expert-cruise", "heldout", "heldout_maps")]
 
+    # a rerun keeps those rows and drives only what is missing; a failure keeps every finished row
+    calls.clear()
+    seen = []
+
+    def failing_evaluate(req):
+        seen.append(req.policy)
+        if len(seen) == 2:
+            raise RuntimeError("killed")
+        return fake_evaluate(req)
+
+    monkeypatch.setattr(evaluate_module, "evaluate", failing_evaluate)
+    with pytest.raises(RuntimeError):
+        write_references(grid, Layout(tmp_path / "results", tmp_path / "runs"), "highway", policies[-3:])
+    assert seen == [policies[-3]] * 2
+    rows = json.loads(out.read_text())["references"]
+    assert [(r["policy"], r.get("evaluation")) for r in rows][-1] == ("encoder:paper/expert-normal", None)
+    assert len(rows) == 5
+    monkeypatch.setattr(evaluate_module, "evaluate", fake_evaluate)
+    calls.clear()
+    write_references(grid, Layout(tmp_path / "results", tmp_path / "runs"), "highway", policies[-3:])
+    assert [c[1] for c in calls] == [policies[-3]]  # only the held-out row of the new policy
+    assert len(json.loads(out.read_text())["references"]) == 6
+    calls.clear()
+    write_references(grid, Layout(tmp_path / "results", tmp_path / "runs"), "highway", policies[-1:], redo=True)
+    assert len(calls) == 2 and len(json.loads(out.read_text())["references"]) == 6
+
 
 def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path, capsys):
     grid = write_grid(tmp_path, TOY_GRID.format(budget=3000).replace("emts: {env_steps_per_decision: 10}",

@@ -88,7 +88,7 @@ def cmd_references(args) -> int:
     scenarios = [args.scenario] if args.scenario else [s for s in grid.scenarios if s != "toy"]
     for s in scenarios:
         out = write_references(grid, layout, s, args.policies or default_policies(grid, s), args.workers,
-                               finals=not args.no_finals)
+                               finals=not args.no_finals, redo=args.redo)
         sys.stdout.write(f"wrote {out}\n")
     return 0
 
@@ -141,5 +141,7 @@ def register(sub) -> None:
                         "and the protocol's shipped encoders)")
     f.add_argument("--no-finals", dest="no_finals", action="store_true",
                    help="only the cells' evaluation seeds, not the grid's final evaluations (held-out maps)")
+    f.add_argument("--redo", action="store_true",
+                   help="drive again the rows the file already holds (default: keep them and add the missing ones)")
     f.add_argument("--workers", type=int, default=2, help="parallel worker processes")
     f.set_defaults(func=cmd_references)

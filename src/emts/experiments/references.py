@@ -62,10 +62,20 @@ def reference_env(grid: Grid, scenario: str):
     return build.env_config(cfg), cfg.eval.episodes  # the env the trainer evaluates in
 
 
+def _row_key(row: dict) -> tuple[str, str]:
+    return row["policy"], row.get("evaluation", "")
+
+
 def write_references(grid: Grid, layout: Layout, scenario: str, policies: list[str], workers: int = 2,
-                     finals: bool = True) -> Path:
+                     finals: bool = True, redo: bool = False) -> Path:
     """Every policy on the cells' evaluation seeds and, with ``finals``, on each of the grid's final
-    evaluation envs (e.g. held-out maps; rows tagged ``evaluation: NAME``)."""
+    evaluation envs (e.g. held-out maps; rows tagged ``evaluation: NAME``).
+
+    The file is rewritten after every (policy, evaluation) and a rerun keeps the rows it already
+    holds for the same seeds (``redo`` drives them again), so an interrupted run resumes and a
+    rerun with other ``policies`` adds to the table instead of replacing it."""
+    import json
+
     from emts.config import to_dict
     from emts.evaluation.evaluate import EvalRequest, evaluate
     from emts.experiments.grid import final_env
@@ -74,15 +84,31 @@ def write_references(grid: Grid, layout: Layout, scenario: str, policies: list[s
     env, episodes = reference_env(grid, scenario)
     envs = [("", env)] + ([(name, final_env(grid, _reference_cell(grid, scenario), name))
                            for name in grid.final_evaluations] if finals else [])
-    rows = []
+    seeds = [env.eval_seed_start, env.eval_seed_start + episodes - 1]
+    out = layout.results / scenario / "references.json"
+    rows: list[dict] = []
+    if out.is_file():
+        try:
+            old = json.loads(out.read_text())
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{out}: not a references file ({exc}); move it away to start again") from None
+        if old.get("episodes") == episodes and old.get("eval_seeds") == seeds:
+            rows = list(old.get("references", []))  # same seeds: keep what was driven before
+    done = {_row_key(r) for r in rows}
     for evaluation, e in envs:
         for policy in policies:
+            key = (policy_label(policy), evaluation)
+            if key in done and not redo:
+                continue
             summary, _ = evaluate(EvalRequest(e, policy, episodes, 0, workers))
-            rows.append({**summary, "scenario": scenario, "policy": policy_label(policy),
-                         "maps": maps_label(e),
-                         **({"evaluation": evaluation} if evaluation else {})})
-    out = layout.results / scenario / "references.json"
-    atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes,
-                            "eval_seeds": [env.eval_seed_start, env.eval_seed_start + episodes - 1],
-                            "references": rows, "run_info": run_info(to_dict(env), 0, policies=policies)})
+            row = {**summary, "scenario": scenario, "policy": key[0], "maps": maps_label(e),
+                   **({"evaluation": evaluation} if evaluation else {})}
+            rows = [r for r in rows if _row_key(r) != key] + [row]
+            done.add(key)
+            atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes,
+                                    "eval_seeds": seeds, "references": rows,
+                                    "run_info": run_info(to_dict(env), 0, policies=[r["policy"] for r in rows])})
+    if not out.is_file():  # nothing new and nothing before: still say so in a file
+        atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes, "eval_seeds": seeds,
+                                "references": rows, "run_info": run_info(to_dict(env), 0, policies=[])})
     return out
