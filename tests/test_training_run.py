@@ -260,16 +260,14 @@ def test_metadrive_highway_smoke_run(tmp_path):
     assert st["counters"]["env_steps"] >= 120 and st["counters"]["learner_steps"] > 0
     info = json.loads((run / "run_info.json").read_text())
     assert info["config"]["scenario"] == "highway" and info["git_commit"]
-    r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--env.time_limit", "20",
-                "--json")
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout)
-    assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 20
-    # the same run with its search changed for the evaluation only
+    # the run evaluates, here with its search changed for the evaluation only (the baselines' smoke
+    # runs evaluate theirs as trained)
     r = run_cli("evaluate", "--scenario", "highway", "--policy", str(run), "--episodes", "1", "--env.time_limit", "20",
                 "--agent", "search.num_simulations=1", "--agent", "experts.prior_correction=sampled_muzero", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads(r.stdout)["agent_overrides"] == ["search.num_simulations=1", "experts.prior_correction=sampled_muzero"]
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 1 and 1 <= out["env_steps"] <= 20
+    assert out["agent_overrides"] == ["search.num_simulations=1", "experts.prior_correction=sampled_muzero"]
     from emts.training.agent import load_trained_agent
 
     agent = load_trained_agent(run, {"search": {"num_simulations": 3}, "experts": {"primitive_children": 2}})
@@ -405,10 +403,13 @@ def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs
     assert summary["success_rate"] == 1.0 and summary["mean_episode_steps"] == 3.0
 
 
-@pytest.mark.parametrize("algo", ["muzero", "smz-discrete", "smz-continuous", "efficient-imitate"])
+@pytest.mark.parametrize("algo", ["muzero", pytest.param("smz-discrete", marks=pytest.mark.slow), "smz-continuous",
+                                  "efficient-imitate"])
 def test_baseline_metadrive_highway_smoke_run(tmp_path, algo):
     """Each baseline trains through the real `emts train` on MetaDrive's highway (tiny budget; the
-    imitation baseline on a one-episode demonstration set recorded here), and the run evaluates."""
+    imitation baseline on a one-episode demonstration set recorded here), and the run evaluates.
+    smz-discrete acts on muzero's 49 actions (only its search differs, tested on the toy task), so
+    its MetaDrive run is in the slow set."""
     run = tmp_path / algo
     extra = []
     if algo == "efficient-imitate":
