@@ -70,7 +70,7 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     (tmp_path / "res" / "roundabout").mkdir()
     (tmp_path / "res" / "roundabout" / "references.json").write_text(json.dumps({"references": [
         {"scenario": "roundabout", "policy": "follower", "episodes": 24, "success_rate": 0.75,
-         "completion_rate": 0.9, "maps": "paper"},
+         "completion_rate": 0.9, "maps": "paper", "crash_rate": 0.125, "out_of_road_rate": 0.0, "timeout_rate": 0.125},
         {"scenario": "roundabout", "policy": "follower", "episodes": 24, "success_rate": 0.25,
          "completion_rate": 0.6, "maps": "heldout", "evaluation": "heldout_maps"}]}))
     out = tmp_path / "fig"
@@ -84,9 +84,9 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     assert rows[1]["success_rate"] == pytest.approx(0.125) and rows[1]["episodes"] == 48
     assert rows[0]["peak_success_rate"] == pytest.approx(0.75) and rows[0]["final_success_rate_range"] == [0.5, 1.0]
     md = (out / "comparison.md").read_text()
-    assert "| roundabout | expert-aggressive | curves | - | 24 | 0.50 | 0.80 |" in md and "min-max" in md
-    assert "| roundabout | follower | curves | paper | 24 | 0.75 | 0.90 |" in md
-    assert "| roundabout | follower | heldout_maps | heldout | 24 | 0.25 | 0.60 |" in md
+    assert "| roundabout | expert-aggressive | curves | - | 24 | 0.50 | 0.80 | - | - | - |" in md and "min-max" in md
+    assert "| roundabout | follower | curves | paper | 24 | 0.75 | 0.90 | 0.12 | 0.00 | 0.12 |" in md
+    assert "| roundabout | follower | heldout_maps | heldout | 24 | 0.25 | 0.60 | - | - | - |" in md
     assert "| roundabout | emts | heldout_maps | 2 | 48 | 0.12 (0.00-0.25) | 0.50 |" in md
     (tmp_path / "bad.json").write_text(json.dumps({"table": {}}))
     assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(tmp_path / "bad.json")]) != 0

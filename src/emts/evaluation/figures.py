@@ -141,6 +141,9 @@ class Reference(NamedTuple):
     source: str
     evaluation: str = ""  # "" on the cells' evaluation seeds; else the grid's final evaluation (e.g. heldout_maps)
     maps: str = ""  # the map set of those seeds (paper, heldout), where known
+    crash_rate: float | None = None  # the episode outcomes besides success, where the file has them
+    out_of_road_rate: float | None = None
+    timeout_rate: float | None = None
 
 
 BAND = "min-max over seeds"
@@ -155,6 +158,10 @@ def _reference_rows(obj, path: Path) -> list[dict]:
         return obj
     raise UserError(f"reference file {path} is neither an `emts evaluate` evaluation.json nor a list of "
                     "evaluation summaries")
+
+
+def _optional_rate(row: dict, key: str) -> float | None:
+    return None if row.get(key) is None else float(row[key])
 
 
 def load_references(paths: list[str]) -> list[Reference]:
@@ -177,7 +184,8 @@ def load_references(paths: list[str]) -> list[Reference]:
             try:
                 out.append(Reference(str(r["scenario"]), str(r["policy"]), int(r.get("episodes", 0)),
                                      float(r["success_rate"]), float(r["completion_rate"]), str(f),
-                                     str(r.get("evaluation", "")), str(r.get("maps", ""))))
+                                     str(r.get("evaluation", "")), str(r.get("maps", "")),
+                                     *(_optional_rate(r, k) for k in ("crash_rate", "out_of_road_rate", "timeout_rate"))))
             except (KeyError, TypeError, ValueError):
                 raise UserError(f"reference file {f}: each summary needs scenario, policy, success_rate and "
                                 "completion_rate") from None
@@ -278,7 +286,8 @@ def summary_table(curves: list[Curve], references: list[Reference] = ()) -> list
                      "evaluation": r.evaluation, "maps": r.maps,
                      "peak_success_rate": r.success_rate, "final_success_rate": r.success_rate,
                      "peak_completion_rate": r.completion_rate, "final_completion_rate": r.completion_rate,
-                     "source": r.source})
+                     "crash_rate": r.crash_rate, "out_of_road_rate": r.out_of_road_rate,
+                     "timeout_rate": r.timeout_rate, "source": r.source})
     return rows
 
 
@@ -338,10 +347,13 @@ def markdown_table(rows: list[dict]) -> str:
     if refs:
         lines += ["", "Drivers alone (experts and encoders, no search, no learning) on the cells' evaluation seeds "
                       "and on the final evaluations' envs:", "",
-                  "| scenario | driver | evaluation | maps | episodes | success | completion |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+                  "| scenario | driver | evaluation | maps | episodes | success | completion | crash | out of road "
+                  "| timeout |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         lines += [f"| {r['scenario']} | {r['algo']} | {r.get('evaluation') or 'curves'} | {r.get('maps') or '-'} | "
-                  f"{r['episodes']} | {r['final_success_rate']:.2f} | {r['final_completion_rate']:.2f} |" for r in refs]
+                  f"{r['episodes']} | {r['final_success_rate']:.2f} | {r['final_completion_rate']:.2f} | "
+                  + " | ".join("-" if r.get(k) is None else f"{r[k]:.2f}"
+                               for k in ("crash_rate", "out_of_road_rate", "timeout_rate")) + " |" for r in refs]
     return "\n".join(lines)
 
 
