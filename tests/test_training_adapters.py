@@ -358,3 +358,39 @@ def test_shipped_encoder_paths_resolve_outside_the_checkout(tmp_path, monkeypatc
     assert not resolve_package_path("src/emts/assets/experts/none.safetensors").exists()
     (tmp_path / "mine.safetensors").write_bytes(b"x")
     assert resolve_package_path("mine.safetensors") == tmp_path.joinpath("mine.safetensors").relative_to(tmp_path)
+
+
+def test_consistency_loss_hand_checks_and_no_gradient_into_its_target():
+    """-cos(predicted state, representation of the observation then seen), masked over the unroll:
+    -1 where they coincide, +1 where opposite, steps past the end ignored; the target is a constant."""
+    from emts.networks.muzero import NetOutput
+    from emts.training.losses import StepOutputs, TorchBatch, consistency_loss
+
+    torch.manual_seed(0)
+    net = MuZeroNet(NetworkConfig(**TOY_NETWORK, action_dim=2))
+    b, j = 4, 2
+    image = torch.randint(0, 256, (b, j, 1, 8, 8), dtype=torch.uint8)
+    with torch.no_grad():
+        target = net.represent(Observation(image.view(b * j, 1, 8, 8))).view(b, j, -1)
+
+    def outputs(states):
+        return StepOutputs([None] + [NetOutput(s, None, None, None, None, None, None) for s in states])
+
+    def batch(mask):
+        return TorchBatch(None, None, None, None, None, None, None, None, None, None,
+                          Observation(image), torch.tensor(mask, dtype=torch.float32))
+
+    full = [[1.0, 1.0]] * b
+    same = outputs([target[:, 0].clone(), 3.0 * target[:, 1]])  # cosine ignores the scale
+    assert float(consistency_loss(net, batch(full), same)) == pytest.approx(-1.0, abs=1e-5)
+    opposite = outputs([-target[:, 0], -target[:, 1]])
+    assert float(consistency_loss(net, batch(full), opposite)) == pytest.approx(1.0, abs=1e-5)
+    # step 2 opposite but past the end everywhere: only step 1 (identical) counts
+    mixed = outputs([target[:, 0].clone(), -target[:, 1]])
+    assert float(consistency_loss(net, batch([[1.0, 0.0]] * b), mixed)) == pytest.approx(-1.0, abs=1e-5)
+    assert float(consistency_loss(net, batch(full), mixed)) == pytest.approx(0.0, abs=1e-5)
+    pred = torch.randn(b, target.shape[-1], requires_grad=True)
+    loss = consistency_loss(net, batch([[1.0, 0.0]] * b), outputs([pred, pred]))
+    loss.backward()
+    assert pred.grad is not None and float(pred.grad.abs().sum()) > 0
+    assert all(p.grad is None for p in net.parameters())  # nothing flows into the representation target

@@ -459,3 +459,21 @@ def test_experts_encoders_key_loads_the_named_checkpoints(tmp_path):
     torch.testing.assert_close(mine[:, 1], theirs[:, 0])
     with pytest.raises(UserError, match="experts.encoders"):
         build.build_parts(from_dict(TrainConfig, {**base, "experts": {"encoders": [str(tmp_path / "none.safetensors")]}}))
+
+
+def test_consistency_loss_trains_end_to_end_and_is_logged(tmp_path):
+    """`--learner.consistency_weight`: the toy run logs loss_consistency (a negative cosine, in [-1, 1])
+    and the dynamics learn to predict the next representation better than at the start."""
+    import csv
+
+    from emts.training.trainer import train
+
+    cfg = toy_config("emts", env_steps=1500, eval={"episodes": 2, "every_env_steps": 1500},
+                     learner={"consistency_weight": 2.0}, log={"every_decisions": 10, "progress": False})
+    train(cfg, tmp_path / "run")
+    with (tmp_path / "run" / "train.csv").open() as f:
+        values = [float(r["loss_consistency"]) for r in csv.DictReader(f) if r["loss_consistency"]]
+    assert len(values) >= 2 and all(-1.0 <= v <= 1.0 for v in values), values
+    assert values[-1] < values[0] - 0.01, values  # seen: -0.91 -> -0.98
+    with pytest.raises(UserError, match="consistency_weight is not available with efficient-imitate"):
+        train(toy_config("efficient-imitate", env_steps=100, learner={"consistency_weight": 1.0}), tmp_path / "ei")

@@ -148,3 +148,16 @@ def test_preset_merge_never_aliases_the_presets():
     assert m == {"a": {"b": 1, "c": 2}, "d": [1]}
 
 
+
+
+def test_unroll_batch_next_observations_for_the_consistency_loss():
+    """t+1..t+J, the last real observation repeated past the end and masked there."""
+    buf = ReplayBuffer(_spec(), 64)
+    buf.add(_traj([5.0, 5.0], [1.0, 1.0]))
+    buf.add(_traj([1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0]))
+    b = make_unroll_batch(buf, np.array([2, 4, 5]), unroll=2, discount=0.5, td_steps=2, next_obs=True)
+    assert b.next_obs.image.shape == (3, 2, 1, 2, 2)
+    np.testing.assert_array_equal(b.next_obs.image[:, :, 0, 0, 0], [[1, 2], [3, 3], [3, 3]])
+    np.testing.assert_array_equal(b.next_obs_mask, [[1, 1], [1, 0], [0, 0]])
+    plain = make_unroll_batch(buf, np.array([2]), unroll=2, discount=0.5, td_steps=2)
+    assert plain.next_obs is None and plain.next_obs_mask is None

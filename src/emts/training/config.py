@@ -135,6 +135,10 @@ class LearnerConfig:
     policy_weight: float = param(1.0, "policy loss weight", low=0.0)
     entropy_weight: float = param(5e-3, "policy entropy bonus weight (authors: 5e-3)", low=0.0)
     entropy_samples: int = param(8, "samples per component for the mixture entropy estimate", low=1, high=256)
+    consistency_weight: float = param(
+        0.0, "weight of EfficientZero's self-supervised consistency loss: the dynamics' state after each unroll action "
+        "against the representation of the observation then seen (negative cosine, no projection heads; "
+        "EfficientZero: 2.0); 0 = off", low=0.0, high=100.0)
     dynamics_grad_scale: float = param(0.5, "gradient scale at each unroll step's hidden state (MuZero: 0.5)", low=0.0, high=1.0)
     replay_ratio: float = param(8.0, "unroll samples trained on per collected decision (updates = ratio * decisions / batch)", low=0.0, high=10000.0)
     min_replay_decisions: int = param(256, "decisions in replay before learning starts", low=1)

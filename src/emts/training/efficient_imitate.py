@@ -188,6 +188,9 @@ class Imitation:
     """Expert data, batch mixing and the extra loss terms of one EfficientImitate run."""
 
     def __init__(self, cfg, net: MuZeroNet, adapter, demos: Demos):
+        if cfg.learner.consistency_weight > 0:
+            raise UserError("--learner.consistency_weight is not available with efficient-imitate (its batches mix in "
+                            "demonstration windows, which carry no later observations); set it to 0")
         self.cfg = cfg
         self.net = net
         self.adapter = adapter

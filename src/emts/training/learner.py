@@ -28,12 +28,14 @@ def to_torch(batch: UnrollBatch) -> TorchBatch:
 
     return TorchBatch(to_torch_observation(batch.obs), t(batch.actions), t(batch.rewards), t(batch.reward_mask),
                       t(batch.values), t(batch.value_mask), t(batch.children), t(batch.policy), t(batch.policy_mask),
-                      t(batch.expert_latents))
+                      t(batch.expert_latents),
+                      None if batch.next_obs is None else to_torch_observation(batch.next_obs), t(batch.next_obs_mask))
 
 
 def loss_weights(cfg: LearnerConfig, expert_aux: float = 0.0) -> LossWeights:
     return LossWeights(value=cfg.value_weight, reward=cfg.reward_weight, policy=cfg.policy_weight,
-                       entropy=cfg.entropy_weight, expert_aux=expert_aux, entropy_samples=cfg.entropy_samples,
+                       entropy=cfg.entropy_weight, expert_aux=expert_aux, consistency=cfg.consistency_weight,
+                       entropy_samples=cfg.entropy_samples,
                        dynamics_grad_scale=cfg.dynamics_grad_scale)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Callable, NamedTuple, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from emts.networks.muzero import MuZeroNet, NetOutput, scale_gradient
@@ -35,6 +36,8 @@ class TorchBatch(NamedTuple):
     policy: Tensor  # [B, J+1, K]
     policy_mask: Tensor  # [B, J+1]
     expert_latents: Tensor | None  # [B, J+1, N, d]
+    next_obs: Observation | None = None  # at t+1..t+J: image [B, J, C, H, W] (consistency loss only)
+    next_obs_mask: Tensor | None = None  # [B, J]
 
 
 class LossWeights(NamedTuple):
@@ -43,6 +46,7 @@ class LossWeights(NamedTuple):
     policy: float = 1.0
     entropy: float = 5e-3
     expert_aux: float = 0.0
+    consistency: float = 0.0
     entropy_samples: int = 8
     dynamics_grad_scale: float = 0.5
 
@@ -80,6 +84,22 @@ def expert_aux_loss(policy: Tensor, latents: Tensor, num_components: int, dim: i
     means = torch.tanh(policy[:, num_components:num_components * (1 + dim)].view(b, num_components, dim))
     m = min(num_components, latents.shape[1])
     return masked_mean(((means[:, :m] - latents[:, :m]) ** 2).sum(-1).mean(-1), mask)
+
+
+def consistency_loss(net: MuZeroNet, batch: TorchBatch, steps: StepOutputs) -> Tensor:
+    """EfficientZero's temporal consistency, without its projection heads: the negative cosine
+    similarity between the state the dynamics predicts after action j and the representation of
+    the observation actually seen then (a constant target: no gradient into that representation),
+    averaged over the J steps inside the trajectory. In [-1, 1]; -1 when they point the same way."""
+    obs = batch.next_obs
+    b, j = obs.image.shape[:2]
+    flat = Observation(*(None if x is None else x.reshape(b * j, *x.shape[2:]) for x in obs))
+    with torch.no_grad():
+        target = net.represent(flat).view(b, j, -1)
+    pred = torch.stack([out.state for out in steps.outs[1:j + 1]], 1)  # [B, J, S]
+    cos = F.cosine_similarity(pred, target, dim=-1)  # [B, J]
+    mask = batch.next_obs_mask
+    return -(cos * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 def unroll(net: MuZeroNet, adapter: ActionAdapter, batch: TorchBatch, grad_scale: float) -> StepOutputs:
@@ -123,6 +143,9 @@ def unroll_loss(net: MuZeroNet, adapter: ActionAdapter, batch: TorchBatch, w: Lo
              - w.entropy * parts["entropy"])
     if "expert_aux" in parts:
         total = total + w.expert_aux * parts["expert_aux"]
+    if batch.next_obs is not None and w.consistency > 0:
+        parts["consistency"] = consistency_loss(net, batch, steps)
+        total = total + w.consistency * parts["consistency"]
     for term in extra_terms:
         for name, val in term(net, batch, steps).items():
             parts[name] = val

@@ -123,9 +123,9 @@ def plot_learning_curve(eval_csv: Path, png: Path, title: str = "") -> Path | No
 
 
 TRAIN_FIELDS = ("env_steps", "decisions", "episodes", "learner_steps", "wall_s", "env_steps_per_s", "replay_decisions",
-                "loss_total", "loss_value", "loss_reward", "loss_policy", "entropy", "train_return", "train_success",
-                "train_completion", "gamma", "alpha", "temperature", "replay_ratio", "policy_lag", "policy_lag_max",
-                "actor_restarts")
+                "loss_total", "loss_value", "loss_reward", "loss_policy", "entropy", "loss_consistency",
+                "train_return", "train_success", "train_completion", "gamma", "alpha", "temperature", "replay_ratio",
+                "policy_lag", "policy_lag_max", "actor_restarts")
 RUN_LOGS = ("train.csv", "eval.csv", "eval_episodes.csv")
 
 

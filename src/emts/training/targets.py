@@ -57,6 +57,9 @@ class UnrollBatch(NamedTuple):
     policy_mask: np.ndarray  # [B, J+1] float32
     expert_latents: np.ndarray | None  # [B, J+1, N, d] float32 (EMTS)
     positions: np.ndarray  # [B] int64: flat replay index of t (for debugging / priorities)
+    # only for the consistency loss: the observations actually seen after each unroll action
+    next_obs: Observation | None = None  # at t+1..t+J: image [B, J, C, H, W] (the last real one past the end)
+    next_obs_mask: np.ndarray | None = None  # [B, J] float32: 1 where t+j lies inside the trajectory
 
 
 def _value_targets(buf: ReplayBuffer, pos: np.ndarray, end: np.ndarray, terminal: np.ndarray, boot: np.ndarray,
@@ -105,8 +108,10 @@ def policy_targets(visits: np.ndarray, valid: np.ndarray, log_p_me: np.ndarray |
 
 
 def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount: float, td_steps: int,
-                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp") -> UnrollBatch:
-    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B]."""
+                      policy_kind: str = "visits", lam: float = 1.0, visit_weight: str = "exp",
+                      next_obs: bool = False) -> UnrollBatch:
+    """Targets for unrolls of ``unroll`` steps starting at flat replay positions ``pos`` [B]
+    (``next_obs``: also the observations at t+1..t+J, for the consistency loss)."""
     d = buf.data
     pos = np.asarray(pos, np.int64)
     end = d["traj_end"][pos]  # [B]
@@ -139,4 +144,6 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
         policy_mask=inside.astype(np.float32),
         expert_latents=d["expert_latents"][clipped] if "expert_latents" in d else None,
         positions=pos,
+        next_obs=from_replay(d, clipped[:, 1:]) if next_obs else None,
+        next_obs_mask=inside[:, 1:].astype(np.float32) if next_obs else None,
     )

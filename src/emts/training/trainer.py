@@ -211,7 +211,8 @@ class Trainer:
         t = self.cfg.targets
         pos = self.replay.sample_positions(batch_size, self.sample_rng)
         return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
-                                 t.posterior_lambda, t.posterior_visits)
+                                 t.posterior_lambda, t.posterior_visits,
+                                 next_obs=self.cfg.learner.consistency_weight > 0)
 
     def _wall(self) -> float:
         return self._wall0 + time.perf_counter() - self._t0
