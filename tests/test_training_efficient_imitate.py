@@ -125,7 +125,7 @@ def _fake_episode(seed: int, n: int) -> dict:
             "distance_m": 1.0, "time_limit": 100, "task": "lane", "expert": "x", "scenario": "highway"}
 
 
-def test_collected_datasets_are_read_as_demonstrations(tmp_path):
+def test_collected_datasets_are_read_as_demonstrations(tmp_path, monkeypatch):
     import json
 
     from emts.experts.dataset import FORMAT, FORMAT_VERSION, MANIFEST, write_episode
@@ -143,6 +143,22 @@ def test_collected_datasets_are_read_as_demonstrations(tmp_path):
 
     with pytest.raises(UserError, match="roundabout"):
         dataset_demos((str(root),), "roundabout")
+    # a run under the paper protocol does not read demonstrations recorded under the strict one
+    with pytest.raises(UserError, match="recorded under the strict protocol, this run trains under paper"):
+        dataset_demos((str(root),), "highway", "paper")
+    paper = tmp_path / "y" / "highway"
+    write_episode(paper, _fake_episode(7, 4))
+    (paper / MANIFEST).write_text(json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION, "expert": "y",
+                                              "scenario": "highway", "env_config": {"protocol": "paper"},
+                                              "episodes": [{"seed": 7}]}))
+    import emts.training.efficient_imitate as ei
+
+    monkeypatch.setattr(ei, "demo_roots", lambda dirs, scenario: [root, paper])  # what runs/experts/data/ would hold
+    assert dataset_demos((), "highway", "paper").end.tolist() == [4] * 4  # the strict set passed over
+    assert dataset_demos((), "highway", "strict").end.tolist() == [3, 3, 3, 5, 5]
+    monkeypatch.setattr(ei, "demo_roots", lambda dirs, scenario: [root])
+    with pytest.raises(UserError, match="recorded under the paper protocol; .* --env.protocol paper"):
+        dataset_demos((), "highway", "paper")
 
 
 def test_expert_value_targets_use_the_imitation_reward():

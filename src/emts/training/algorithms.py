@@ -95,7 +95,7 @@ def _imitation(cfg: TrainConfig, scenario, net, adapter) -> Extension:
 
     demos = scenario.demonstrations(cfg)
     if demos is None:
-        demos = dataset_demos(tuple(cfg.imitation.data), cfg.scenario)
+        demos = dataset_demos(tuple(cfg.imitation.data), cfg.scenario, cfg.env.protocol)
     return Imitation(cfg, net, adapter, demos)
 
 

@@ -145,17 +145,30 @@ def demo_roots(dirs: tuple[str, ...], scenario: str) -> list[Path]:
     return roots
 
 
-def dataset_demos(dirs: tuple[str, ...], scenario: str) -> Demos:
+def dataset_demos(dirs: tuple[str, ...], scenario: str, protocol: str = "strict") -> Demos:
+    """The demonstrations of ``scenario`` recorded under ``protocol``: from ``dirs`` (each must
+    match), else every matching dataset under runs/experts/data/ (others are passed over)."""
     from emts.experts.demos import load_demonstrations
 
-    episodes = []
+    episodes, other = [], []
     for root in demo_roots(dirs, scenario):
         ds = load_demonstrations(root)  # npz or Minari
         if ds.scenario != scenario:
             raise UserError(f"config key 'imitation.data': {root} holds {ds.scenario} demonstrations, this run trains "
                             f"on {scenario}")
+        recorded = (ds.manifest.get("env_config") or {}).get("protocol", "strict")
+        if recorded != protocol:
+            if dirs:
+                raise UserError(f"config key 'imitation.data': {root} was recorded under the {recorded} protocol, "
+                                f"this run trains under {protocol}")
+            other.append(str(root))
+            continue
         for ep in ds:
             episodes.append((ep["obs"], ep["actions"]))
+    if not episodes and other:
+        raise UserError(f"--algo efficient-imitate needs {scenario} demonstrations recorded under the {protocol} "
+                        f"protocol; {', '.join(other)} were recorded under another: run `emts experts collect ... "
+                        f"--env.protocol {protocol}` into another folder")
     return Demos.from_episodes(episodes)
 
 
