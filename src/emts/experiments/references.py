@@ -95,6 +95,12 @@ def write_references(grid: Grid, layout: Layout, scenario: str, policies: list[s
         if old.get("episodes") == episodes and old.get("eval_seeds") == seeds:
             rows = list(old.get("references", []))  # same seeds: keep what was driven before
     done = {_row_key(r) for r in rows}
+
+    def save(rows: list[dict]) -> None:
+        atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes, "eval_seeds": seeds,
+                                "references": rows,
+                                "run_info": run_info(to_dict(env), 0, policies=[r["policy"] for r in rows])})
+
     for evaluation, e in envs:
         for policy in policies:
             key = (policy_label(policy), evaluation)
@@ -105,10 +111,7 @@ def write_references(grid: Grid, layout: Layout, scenario: str, policies: list[s
                    **({"evaluation": evaluation} if evaluation else {})}
             rows = [r for r in rows if _row_key(r) != key] + [row]
             done.add(key)
-            atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes,
-                                    "eval_seeds": seeds, "references": rows,
-                                    "run_info": run_info(to_dict(env), 0, policies=[r["policy"] for r in rows])})
-    if not out.is_file():  # nothing new and nothing before: still say so in a file
-        atomic_write_json(out, {"grid": grid.name, "scenario": scenario, "episodes": episodes, "eval_seeds": seeds,
-                                "references": rows, "run_info": run_info(to_dict(env), 0, policies=[])})
+            save(rows)
+    if not out.is_file():  # nothing driven and nothing before: still an (empty) table
+        save(rows)
     return out
