@@ -88,3 +88,61 @@ def test_the_follower_keeps_its_lane_under_every_protocol(protocol):
     assert "follower" in BUILTIN_DRIVERS
     assert d.policy.LANE_CHANGE_FREQ >= 10 ** 9 and d.policy.LANE_CHANGE_SPEED_INCREASE >= 1000
     assert d.policy.NORMAL_SPEED >= 40  # brisk: it is held back only by the car ahead
+
+
+class _Lane:
+    def __init__(self, length, radius=None):
+        self.length, self.radius = length, radius
+
+    def local_coordinates(self, position):
+        return position, 0.0  # the ego's longitudinal position is its `position` here
+
+
+def _styled_on_route(roads, ego_at):
+    """A StyledIDMPolicy on a route of roads [(length, curved)], the ego `ego_at` metres into the first."""
+    from emts.experts.policies import StyledIDMPolicy
+
+    nodes = [f"n{i}" for i in range(len(roads) + 1)]
+    lanes = [[_Lane(length, 20.0 if curved else None)] * 3 for length, curved in roads]
+    graph = {a: {b: ls} for a, b, ls in zip(nodes[:-1], nodes[1:], lanes)}
+    nav = SimpleNamespace(map=SimpleNamespace(road_network=SimpleNamespace(graph=graph)), checkpoints=nodes,
+                          _target_checkpoints_index=[0, 1])
+    policy = object.__new__(StyledIDMPolicy)
+    policy.control_object = SimpleNamespace(navigation=nav, position=ego_at)
+    policy.routing_target_lane = lanes[0][0]
+    return policy
+
+
+@pytest.mark.parametrize("roads,ego_at,distance,ahead", [
+    ([(100, False), (50, False), (30, True)], 0, 120, False),   # the curve starts 150 m ahead
+    ([(100, False), (50, False), (30, True)], 40, 120, True),   # ... and 110 m ahead
+    ([(100, False), (50, False), (30, True)], 40, 100, False),  # ... beyond a 100 m look
+    ([(100, False), (50, False), (30, False)], 90, 500, False),  # a straight route
+    ([(100, False), (30, True)], 99, 1, True),                  # the curve is the next road
+])
+def test_curve_ahead_measures_along_the_route(roads, ego_at, distance, ahead):
+    assert _styled_on_route(roads, ego_at)._curve_ahead(distance) is ahead
+
+
+@pytest.mark.slow
+def test_the_keep_right_driver_stays_on_the_paper_roundabout():
+    """Paper roundabout, evaluation seed 100001: keep-right once moved onto the edge lane and touched its line."""
+    from emts.envs.scenarios import make_env
+    from emts.experiments.grid import load_grid
+    from emts.experiments.references import reference_env
+    from emts.experts.drivers import make_driver
+
+    env_cfg, _ = reference_env(load_grid("configs/experiments/paper.yaml"), "roundabout")
+    env = make_env("roundabout", config=env_cfg)
+    try:
+        driver = make_driver("expert-normal")
+        obs, info = env.reset(seed=100001)
+        driver.reset(env, 100001)
+        for _ in range(300):  # past the roundabout's entry (left the road at step 144)
+            obs, r, term, trunc, info = env.step(driver.act(obs, env))
+            if term or trunc:
+                break
+        assert not info.get("out_of_road")
+        assert info["route_completion"] > 0.3
+    finally:
+        env.close()

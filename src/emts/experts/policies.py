@@ -57,6 +57,7 @@ class StyledIDMPolicy(IDMPolicy):
     BRAKE_DECEL = 5.0  # m/s^2 given by full brake
     GAP_GAIN = 0.0  # km/h of lane speed per metre of free gap ahead (0: compare front cars' speeds only)
     PREFERRED_LANE = None  # "left" / "right": drift one lane that way whenever it is safe and not slower; None: stay
+    CURVE_LOOKAHEAD = 120.0  # m: no move onto an edge lane this close to a curve (the edge lines are continuous)
 
     def act(self, *args, **kwargs):
         self.target_speed = self.NORMAL_SPEED  # lane_change_policy may lower it (creep), curves cap it below
@@ -283,8 +284,26 @@ class StyledIDMPolicy(IDMPolicy):
         lane = current_lanes[idx + step]
         nxt = self.control_object.navigation.next_ref_lanes
         if nxt and not any(lane.is_previous_lane_of(ln) for ln in nxt):
-            return None  # a lane that does not go on along the route (the outer lane before a roundabout left the road)
+            return None  # a lane that does not go on along the route
+        if idx + step in (0, len(current_lanes) - 1) and self._curve_ahead(self.CURVE_LOOKAHEAD):
+            return None  # the edge lane into a curve: a keep-right driver touched the roundabout's continuous edge line
         return f_obj, f_dist, lane
+
+    def _curve_ahead(self, distance: float) -> bool:
+        """Whether the route has a curved lane within `distance` metres ahead of the ego."""
+        nav = self.control_object.navigation
+        graph = nav.map.road_network.graph
+        lane = self.routing_target_lane
+        ahead = lane.length - lane.local_coordinates(self.control_object.position)[0]
+        start = nav._target_checkpoints_index[-1]  # the road after the current one
+        for a, b in zip(nav.checkpoints[start:-1], nav.checkpoints[start + 1 :]):
+            if ahead > distance:
+                return False
+            lanes = graph[a][b]
+            if any(getattr(ln, "radius", None) for ln in lanes):
+                return True
+            ahead += lanes[0].length
+        return False
 
 
 class DeterministicExpertPolicy(BasePolicy):
