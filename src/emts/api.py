@@ -105,7 +105,7 @@ class _EncoderPlanner:
             raise UserError(f"encoder agents read the [5, 84, 84] driving observation; this env gives {list(np.shape(obs))}")
         speed = _speed_of(info)
         with torch.no_grad():
-            lat = self.experts.latents(np.asarray(obs)[None], torch.tensor([speed]))[0]  # [N, d]
+            lat = self.experts.latents(np.asarray(obs)[None], torch.tensor([speed]), info.get("lane_pose"))[0]  # [N, d]
             acts = self.decoder.actions(lat, torch.full((len(lat),), speed)).numpy().astype(np.float64)  # [N, T, 2]
         lat = lat.numpy().astype(np.float32)
         experts = [{"name": n, "latent": lat[i], "actions": acts[i]} for i, n in enumerate(self.experts.names)]

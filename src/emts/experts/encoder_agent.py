@@ -46,6 +46,7 @@ class EncoderAgent:
     @torch.no_grad()
     def act(self, obs: np.ndarray, env) -> np.ndarray:
         speed = float(env.vehicle.speed)
-        z = self.ensemble.latents(obs[None], torch.tensor([speed]))[:, 0]  # [1, d]
+        pose = env.lane_pose() if self.ensemble.pose_input else None
+        z = self.ensemble.latents(obs[None], torch.tensor([speed]), pose)[:, 0]  # [1, d]
         actions, _ = self.decoder.decode(z, torch.tensor([speed]))
         return actions[0].numpy().astype(np.float64)
