@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from emts.errors import UserError
+from emts.observation import batched
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "assets" / "agents"
 
@@ -63,7 +64,8 @@ class _SearchPlanner:
                             f"this env gives {list(np.shape(obs))}")
         speed = _speed_of(info)
         progress = progress_of(info)[None] if t.actor.net.config.progress_input else None
-        plan = t.actor.plan(np.asarray(obs)[None], np.array([speed]), t.params, progress)
+        pose = info.get("lane_pose")
+        plan = t.actor.plan(batched(np.asarray(obs)[None], [speed], progress, None if pose is None else [pose]), t.params)
         actions = np.asarray(plan.env_actions[0], dtype=np.float64).reshape(-1, 2)
         visits = plan.visits[0].astype(np.int64)
         q = getattr(plan, "root_q", None)

@@ -90,10 +90,10 @@ def to_torch(obs: Observation) -> Observation:
     return Observation(*(None if x is None else torch.as_tensor(np.ascontiguousarray(x)) for x in obs))
 
 
-def batched(image: np.ndarray, speed=None, progress=None) -> Observation:
-    """A batched Observation from arrays (speed [B] and progress [B, 2] as float32 when given)."""
-    return Observation(np.ascontiguousarray(image), None if speed is None else np.asarray(speed, np.float32),
-                       None if progress is None else np.asarray(progress, np.float32))
+def batched(image: np.ndarray, speed=None, progress=None, lane_pose=None) -> Observation:
+    """A batched Observation from arrays (speed [B], progress [B, 2], lane_pose [B, 2] as float32 when given)."""
+    f32 = lambda x: None if x is None else np.asarray(x, np.float32)  # noqa: E731
+    return Observation(np.ascontiguousarray(image), f32(speed), f32(progress), f32(lane_pose))
 
 
 def stored_inputs(network_config) -> tuple[str, ...]:
