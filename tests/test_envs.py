@@ -56,24 +56,6 @@ def test_out_of_road_terminates_with_its_penalty():
         assert info["reward_terms"]["termination"] == env.cfg.reward.out_of_road
 
 
-@pytest.mark.parametrize("steer", [0.3, -0.3])
-def test_lane_pose_follows_a_steer_off_the_lane_centre(steer):
-    """``info["lane_pose"]``: centred and aligned at the start; steering left (+) turns the heading
-    left of the lane's (+) and moves the ego left of its centre (-), in proportion to the lane width."""
-    with make_env("highway") as env:
-        _, info = env.reset(seed=100000)
-        np.testing.assert_allclose(info["lane_pose"], [0.0, 0.0], atol=0.02)
-        poses = []
-        for _ in range(20):
-            _, _, term, trunc, info = env.step(np.array([0.5, steer]))
-            poses.append(info["lane_pose"])
-        poses = np.array(poses)
-        assert info["lane_pose"].dtype == np.float32 and poses.shape == (20, 2)
-        sign = np.sign(steer)
-        assert sign * poses[-1, 1] > 0.1 and np.all(sign * np.diff(poses[:, 1]) >= -1e-3)  # heading error grows
-        assert -sign * poses[-1, 0] > 0.05 and np.all(np.abs(poses[:, 0]) <= 0.5 + 1e-3)  # within its lane
-
-
 def test_crash_terminates_with_its_penalty():
     # Full throttle straight into the traffic ahead (seed chosen from a measured rollout).
     with make_env("highway") as env:

@@ -101,9 +101,6 @@ def test_collection_is_resumable_without_duplicates(tmp_path):
     assert ep["actions"].shape == (30, 2) and np.all(np.abs(ep["actions"]) <= 1)
     assert ep["dones"][-1] and not ep["dones"][:-1].any() and ep["timeout"]
     assert ep["speed_mps"][0] == 0.0 or ep["speed_mps"][0] >= 0
-    assert ep["lane_pose"].shape == (30, 2) and ep["lane_pose"].dtype == np.float32  # the pose when obs[t] was seen
-    np.testing.assert_allclose(ep["lane_pose"][0], [0.0, 0.0], atol=0.02)  # spawned on the lane centre, aligned
-    assert ep["final_lane_pose"].shape == (2,)
     keep = episode_path(root, 5)
     mtime = keep.stat().st_mtime_ns
     before7 = read_episode(episode_path(root, 7))
@@ -418,65 +415,3 @@ def test_mixed_control_collection_on_metadrive(tmp_path):
     with pytest.raises(UserError):
         collect(CollectRequest("expert-cruise", cfg, 2, tmp_path / "z", seed=11, learner="no/such.safetensors"),
                 progress=False)
-
-
-# -- the lane-pose input ------------------------------------------------------------------------
-def test_a_pose_encoder_learns_what_only_the_pose_tells():
-    """The windows' actions depend on the lane pose alone (the views are noise): a pose_input encoder
-    fits them, one without the pose cannot; its checkpoint keeps the flag."""
-    from emts.experts.train import EncoderTrainConfig, Windows, predict, train_encoder
-
-    dec = _tiny_decoder()
-
-    def windows(n, seed):
-        g = torch.Generator().manual_seed(seed)
-        obs = torch.randint(0, 256, (n, 5, 84, 84), generator=g, dtype=torch.uint8)
-        speed = torch.full((n,), 5.0)
-        pose = torch.stack([torch.rand(n, generator=g) - 0.5, (torch.rand(n, generator=g) - 0.5) * 0.4], -1)
-        z = torch.stack([-1.6 * pose[:, 0], 3.0 * pose[:, 1], torch.zeros(n)], -1)  # steer back to the lane centre
-        with torch.no_grad():
-            actions = dec.actions(z, speed)
-        return Windows(obs, speed, actions, np.array(["highway"] * n), np.arange(n), np.zeros(n, int), pose)
-
-    train, val = windows(192, 0), windows(64, 1)
-    err = {}
-    for pose_input in (False, True):
-        cfg = EncoderTrainConfig(epochs=25, batch_size=32, lr=3e-3, dropout=0.0, shift_px=0, pose_input=pose_input)
-        bank, hist = train_encoder(train, val, dec, cfg, progress=False)
-        err[pose_input] = min(h["val_mse"] for h in hist)
-        if pose_input:
-            assert bank.pose_input and bank.w1.shape[1] == bank.feat + 4
-            with pytest.raises(ValueError, match="lane pose"):
-                bank(val.obs[:2], val.speed[:2])
-            z = predict(bank, val)
-            assert torch.corrcoef(torch.stack([z[:, 0], val.pose[:, 0]]))[0, 1] < -0.8
-    assert err[True] < 0.3 * err[False]
-
-
-def test_pose_flag_survives_the_checkpoint_and_an_ensemble_is_one_kind(tmp_path):
-    torch.manual_seed(0)
-    with_pose, without = EncoderBank(1, 3, 32, pose_input=True), EncoderBank(1, 3, 32)
-    save_encoder(tmp_path / "p.safetensors", with_pose, torch.full((3,), 0.3), {"expert": "p"})
-    save_encoder(tmp_path / "n.safetensors", without, torch.full((3,), 0.3), {"expert": "n"})
-    ens = load_encoder(tmp_path / "p.safetensors")
-    assert ens.pose_input
-    obs = np.random.default_rng(0).integers(0, 256, (2, 5, 84, 84), dtype=np.uint8)
-    a = ens.latents(obs, [3.0, 3.0], [[0.0, 0.0], [0.0, 0.0]])
-    b = ens.latents(obs, [3.0, 3.0], [[0.4, -0.2], [0.4, -0.2]])
-    assert not torch.allclose(a, b)  # the pose moves the latent
-    torch.testing.assert_close(a, with_pose(torch.from_numpy(obs), torch.tensor([3.0, 3.0]), torch.zeros(2, 2)).detach())
-    with pytest.raises(UserError, match="lane pose"):
-        ens.latents(obs, [3.0, 3.0])
-    with pytest.raises(UserError, match="pose_input"):
-        ExpertEnsemble.load([tmp_path / "p.safetensors", tmp_path / "n.safetensors"])
-    assert not load_encoder(tmp_path / "n.safetensors").pose_input
-
-
-def test_pose_training_refuses_a_dataset_recorded_without_the_pose(tmp_path):
-    from emts.experts.train import EncoderTrainConfig, load_windows
-
-    collect_fake(tmp_path / "d", seeds=[0, 1])  # episodes without lane_pose (recorded before it existed)
-    train, _, _ = load_windows([tmp_path / "d"], 10, EncoderTrainConfig(val_share=0.0), progress=False)
-    assert len(train) and train.pose is None
-    with pytest.raises(UserError, match="lane pose"):
-        load_windows([tmp_path / "d"], 10, EncoderTrainConfig(pose_input=True, val_share=0.0), progress=False)

@@ -45,7 +45,7 @@ class FixedExperts(BoxGaussianExperts):
         super().__init__(std=(0.2, 0.3), latent_dim=3)
         self._l = torch.tensor(latents, dtype=torch.float32)
 
-    def latents(self, obs, speed=None, pose=None):
+    def latents(self, obs, speed=None):
         return self._l.expand(obs.shape[0], -1, -1).clone()
 
 
@@ -114,7 +114,7 @@ class WideSquashedExperts:
         self._l = torch.tensor([[0.3, 0.0, 0.0], [-0.2, 0.2, 0.0]])
         self.sigma = torch.ones(2, 3)
 
-    def latents(self, obs, speed=None, pose=None):
+    def latents(self, obs, speed=None):
         return self._l.expand(obs.shape[0], -1, -1).clone()
 
     def log_density(self, z, latents):

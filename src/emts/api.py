@@ -23,7 +23,6 @@ from typing import Any, Mapping
 import numpy as np
 
 from emts.errors import UserError
-from emts.observation import batched
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "assets" / "agents"
 
@@ -64,8 +63,7 @@ class _SearchPlanner:
                             f"this env gives {list(np.shape(obs))}")
         speed = _speed_of(info)
         progress = progress_of(info)[None] if t.actor.net.config.progress_input else None
-        pose = info.get("lane_pose")
-        plan = t.actor.plan(batched(np.asarray(obs)[None], [speed], progress, None if pose is None else [pose]), t.params)
+        plan = t.actor.plan(np.asarray(obs)[None], np.array([speed]), t.params, progress)
         actions = np.asarray(plan.env_actions[0], dtype=np.float64).reshape(-1, 2)
         visits = plan.visits[0].astype(np.int64)
         q = getattr(plan, "root_q", None)
@@ -107,7 +105,7 @@ class _EncoderPlanner:
             raise UserError(f"encoder agents read the [5, 84, 84] driving observation; this env gives {list(np.shape(obs))}")
         speed = _speed_of(info)
         with torch.no_grad():
-            lat = self.experts.latents(np.asarray(obs)[None], torch.tensor([speed]), info.get("lane_pose"))[0]  # [N, d]
+            lat = self.experts.latents(np.asarray(obs)[None], torch.tensor([speed]))[0]  # [N, d]
             acts = self.decoder.actions(lat, torch.full((len(lat),), speed)).numpy().astype(np.float64)  # [N, T, 2]
         lat = lat.numpy().astype(np.float32)
         experts = [{"name": n, "latent": lat[i], "actions": acts[i]} for i, n in enumerate(self.experts.names)]

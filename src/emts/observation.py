@@ -6,10 +6,7 @@ decisions):
 
 * ``image``    [B, C, H, W] uint8: the bird's-eye view (the toy task: its state bands);
 * ``speed``    [B] float32: ego speed in m/s (networks with ``speed_input``);
-* ``progress`` [B, 2] float32: [time left / time limit, route left] in [0, 1] (``progress_input``);
-* ``lane_pose`` [B, 2] float32: [lateral offset / lane width, heading error rad] in the ego's lane,
-  read by the expert encoders trained with ``pose_input`` (never stored in the replay: the
-  encoders run at the search's root only).
+* ``progress`` [B, 2] float32: [time left / time limit, route left] in [0, 1] (``progress_input``).
 
 Built from an env step's ``(obs, info)`` by :func:`from_env` -- the only place that reads these
 inputs out of ``info``. The replay stores an optional input only when the network reads it
@@ -31,7 +28,6 @@ class Observation(NamedTuple):
     image: Any  # [B, C, H, W] uint8
     speed: Any = None  # [B] float32 m/s (None: not carried)
     progress: Any = None  # [B, 2] float32 (None: not carried)
-    lane_pose: Any = None  # [B, 2] float32 (None: not carried; the env's info["lane_pose"])
 
 
 class InputSpec(NamedTuple):
@@ -62,9 +58,7 @@ def progress_of(info: Mapping) -> np.ndarray:
 def from_env(obs: np.ndarray, info: Mapping) -> Observation:
     """One decision's observation (unbatched: image [C, H, W], speed [], progress [2]) from an
     env's ``(obs, info)`` after ``reset`` or a step."""
-    pose = info.get("lane_pose")
-    return Observation(obs, np.float32(info.get("speed_mps", 0.0)), progress_of(info),
-                       None if pose is None else np.asarray(pose, np.float32))
+    return Observation(obs, np.float32(info.get("speed_mps", 0.0)), progress_of(info))
 
 
 def stack(items: list[Observation]) -> Observation:
@@ -90,10 +84,10 @@ def to_torch(obs: Observation) -> Observation:
     return Observation(*(None if x is None else torch.as_tensor(np.ascontiguousarray(x)) for x in obs))
 
 
-def batched(image: np.ndarray, speed=None, progress=None, lane_pose=None) -> Observation:
-    """A batched Observation from arrays (speed [B], progress [B, 2], lane_pose [B, 2] as float32 when given)."""
-    f32 = lambda x: None if x is None else np.asarray(x, np.float32)  # noqa: E731
-    return Observation(np.ascontiguousarray(image), f32(speed), f32(progress), f32(lane_pose))
+def batched(image: np.ndarray, speed=None, progress=None) -> Observation:
+    """A batched Observation from arrays (speed [B] and progress [B, 2] as float32 when given)."""
+    return Observation(np.ascontiguousarray(image), None if speed is None else np.asarray(speed, np.float32),
+                       None if progress is None else np.asarray(progress, np.float32))
 
 
 def stored_inputs(network_config) -> tuple[str, ...]:

@@ -264,8 +264,7 @@ class DrivingEnv(gym.Env):
         return self._obs(o), {"seed": self.seed_used, "task": self.task, "scenario": self.cfg.scenario,
                               "protocol": self.cfg.protocol, "map_seed": self.map_seed, "lanes": lanes,
                               "route_length_m": self.route_length, "time_limit": self.max_steps,
-                              "speed_mps": float(self.vehicle.speed), "lane_pose": self.lane_pose(),
-                              **self.progress_info()}
+                              "speed_mps": float(self.vehicle.speed), **self.progress_info()}
 
     def step(self, action):
         if self._md is None:
@@ -299,8 +298,7 @@ class DrivingEnv(gym.Env):
         info = {
             "success": outcome.success, "crash": outcome.crash, "out_of_road": outcome.out_of_road,
             "timeout": timeout, **self.progress_info(),
-            "speed_kmh": float(self.vehicle.speed_km_h), "speed_mps": float(self.vehicle.speed), "lane_pose": self.lane_pose(),
-            "reward_terms": terms._asdict(),
+            "speed_kmh": float(self.vehicle.speed_km_h), "speed_mps": float(self.vehicle.speed), "reward_terms": terms._asdict(),
             "steps": self._steps, "return": self._return, "seed": self.seed_used, "task": self.task,
         }
         return self._obs(o), float(r), terminated, timeout, info
@@ -323,17 +321,6 @@ class DrivingEnv(gym.Env):
                                decisions_left=max(0, self.max_steps - self._steps) // spec.decision_steps)
         return paper_step_terms(spec.paper_reward, spec.avg_speed_mps, spec.decision_steps, state, outcome,
                                 self._decision_return)
-
-    def lane_pose(self) -> np.ndarray:
-        """``[lateral offset / lane width, heading error rad]`` (float32 [2]) of the ego in the lane it
-        is on. Why: a heading error of a few degrees is a pixel of the 84 x 84 view, and the
-        experts steer by this pose, so an encoder that sees only the view drifts off the road."""
-        v = self.vehicle
-        lane = v.lane
-        long, lat = lane.local_coordinates(v.position)
-        width = max(float(lane.width_at(long)), 1e-3)
-        heading_error = (v.heading_theta - lane.heading_theta_at(long) + math.pi) % (2 * math.pi) - math.pi
-        return np.array([float(lat) / width, heading_error], np.float32)
 
     def progress_info(self) -> dict[str, float]:
         """``time_left`` (fraction of the time limit) and ``route_completion`` now, as in ``info``."""

@@ -22,9 +22,7 @@ key                    dtype, shape                meaning
 ``road``               str [L]                     road id after step t (lane changes = index changes on one road)
 ``heading_rad``        float32 [L]                 (optional) ego world heading when ``obs[t]`` was seen
 ``expert_control``     bool [L]                    (optional, mixed-control datasets) the expert drove step t
-``lane_pose``          float32 [L, 2]              (optional) ``[lateral offset / lane width, heading error rad]``
-                                                   in the ego's lane when ``obs[t]`` was seen (env ``info``)
-``final_obs``, ...     uint8 [5, 84, 84], float32  (optional) observation, speed, heading, pose after the last step
+``final_obs``, ...     uint8 [5, 84, 84], float32  (optional) observation, speed and heading after the last step
 ``seed`` ... scalars   0-d arrays                  see :data:`OUTCOME_KEYS`
 =====================  ==========================  =============================================
 
@@ -62,11 +60,9 @@ MANIFEST = "dataset.json"
 EPISODE_DIR = "episodes"
 OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
                 "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
-OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ()),
-                       "lane_pose": (np.float32, (2,))}
+OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
 # (optional, per episode) the state after the last step: Minari's observations include it (emts.experts.minari_io)
-FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ()),
-              "final_lane_pose": (np.float32, (2,))}
+FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ())}
 ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
               "speed_mps": (np.float32, ()), "dones": (np.bool_, ()), "front_dist_m": (np.float32, ()),
               "lane_index": (np.int16, ()), "road": (None, ())}
@@ -120,8 +116,8 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
 
     obs, info = env.reset(seed=int(seed))
     driver.reset(env, int(seed))
-    speed, pose = float(info["speed_mps"]), np.asarray(info["lane_pose"], np.float32)
-    frames, actions, rewards, speeds, fronts, lanes, roads, headings, poses = [], [], [], [], [], [], [], [], []
+    speed = float(info["speed_mps"])
+    frames, actions, rewards, speeds, fronts, lanes, roads, headings = [], [], [], [], [], [], [], []
     control: list[bool] = []
     mixed = isinstance(driver, MixedControlDriver)
     while True:
@@ -132,14 +128,13 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
         headings.append(float(env.vehicle.heading_theta))
         actions.append(a)
         speeds.append(speed)
-        poses.append(pose)
         obs, r, term, trunc, info = env.step(a)
         f, lane_i, road = measure_step(env)
         rewards.append(r)
         fronts.append(f)
         lanes.append(lane_i)
         roads.append(road)
-        speed, pose = float(info["speed_mps"]), np.asarray(info["lane_pose"], np.float32)
+        speed = float(info["speed_mps"])
         if term or trunc:
             break
     n = len(actions)
@@ -157,7 +152,6 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
         "lane_index": np.asarray(lanes, np.int16),
         "road": np.asarray(roads, dtype=str),
         "heading_rad": np.asarray(headings, np.float32),
-        "lane_pose": np.stack(poses).astype(np.float32), "final_lane_pose": pose,
         "final_obs": np.asarray(obs, np.uint8), "final_speed_mps": np.float32(speed),
         "final_heading_rad": np.float32(env.vehicle.heading_theta),
         "seed": int(seed), "success": bool(info["success"]), "crash": bool(info["crash"]),

@@ -3,9 +3,7 @@
 **Network** (one per expert, shared architecture). A small CNN over the bird's-eye view at the
 window start (``uint8 [5, 84, 84]``, scaled to [0, 1]) -- conv 8x8/4 (16) -> conv 4x4/2 (32) ->
 conv 3x3/2 (32), SiLU -- flattened (512) and concatenated with the current speed
-(``v / 10``, ``(v / 10)^2``) and, for an encoder trained with ``pose_input``, the ego's pose in
-its lane (``[lateral offset / lane width, heading error rad]``, env ``info["lane_pose"]``: a few
-degrees of heading error are a pixel of the view), then an MLP (``hidden``) to the latent ``z = tanh(.)`` in
+(``v / 10``, ``(v / 10)^2``), then an MLP (``hidden``) to the latent ``z = tanh(.)`` in
 (-1, 1)^d. :class:`EncoderBank` holds N such networks as *one* module: the convolutions are
 grouped (``groups=N``) and the MLPs batched matrix products, so all experts run in a single
 forward pass (what the EMTS search calls once per planning decision).
@@ -45,8 +43,6 @@ CHECKPOINT_KIND = "expert_encoder"
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "experts"
 DEFAULT_EXPERTS = ("expert-normal", "expert-aggressive", "expert-cruise")
 V_SCALE = 10.0
-POSE_DIM = 2  # [lateral offset / lane width, heading error rad]
-POSE_SCALE = (2.0, 5.0)  # to about [-1, 1]: |offset| <= ~0.5 of a lane, heading errors up to ~0.3 rad in a lane change
 SIGMA_MIN, SIGMA_MAX = 0.05, 2.0
 _EPS = 1e-6
 
@@ -78,13 +74,11 @@ def shipped_encoder_paths(protocol: str, scenario: str) -> tuple[Path, ...]:
 
 
 class EncoderBank(nn.Module):
-    """N intention encoders evaluated together: ``forward(obs [B,5,84,84], speed [B], pose [B,2]) -> z [B, N, d]``
-    (``pose`` only for a bank built with ``pose_input``)."""
+    """N intention encoders evaluated together: ``forward(obs [B,5,84,84], speed [B]) -> z [B, N, d]``."""
 
-    def __init__(self, num_experts: int = 1, latent_dim: int = 3, hidden: int = 128, dropout: float = 0.0,
-                 pose_input: bool = False):
+    def __init__(self, num_experts: int = 1, latent_dim: int = 3, hidden: int = 128, dropout: float = 0.0):
         super().__init__()
-        self.num_experts, self.latent_dim, self.hidden, self.pose_input = num_experts, latent_dim, hidden, pose_input
+        self.num_experts, self.latent_dim, self.hidden = num_experts, latent_dim, hidden
         self.dropout = nn.Dropout(dropout)  # training only (no parameters; inference is unaffected)
         n = num_experts
         layers: list[nn.Module] = []
@@ -94,7 +88,7 @@ class EncoderBank(nn.Module):
             c_in = c
         self.conv = nn.Sequential(*layers)
         self.feat = CONV[-1][0] * 4 * 4
-        self.w1 = nn.Parameter(torch.empty(n, self.feat + 2 + (POSE_DIM if pose_input else 0), hidden))
+        self.w1 = nn.Parameter(torch.empty(n, self.feat + 2, hidden))
         self.b1 = nn.Parameter(torch.zeros(n, hidden))
         self.w2 = nn.Parameter(torch.empty(n, hidden, latent_dim))
         self.b2 = nn.Parameter(torch.zeros(n, latent_dim))
@@ -104,20 +98,14 @@ class EncoderBank(nn.Module):
         with torch.no_grad():
             self.w2.mul_(0.1)  # start near z = 0 (the middle of the box)
 
-    def forward(self, obs: torch.Tensor, speed: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         x = obs.float() * (1.0 / 255.0) if obs.dtype == torch.uint8 else obs.float()
         B, n = x.shape[0], self.num_experts
         if n > 1:
             x = x.repeat(1, n, 1, 1)
         h = self.conv(x).reshape(B, n, self.feat)
         s = (speed.float().reshape(B, 1, 1) / V_SCALE).expand(B, n, 1)
-        extra = [s, s * s]
-        if self.pose_input:
-            if pose is None:
-                raise ValueError("this encoder reads the lane pose: pass pose [B, 2] (env info['lane_pose'])")
-            scale = torch.tensor(POSE_SCALE, dtype=torch.float32, device=x.device)
-            extra.append((pose.float().reshape(B, 1, POSE_DIM) * scale).expand(B, n, POSE_DIM))
-        h = torch.cat([self.dropout(h), *extra], -1)  # [B, N, F+2(+2)]
+        h = torch.cat([self.dropout(h), s, s * s], -1)  # [B, N, F+2]
         h = self.dropout(torch.nn.functional.silu(torch.einsum("bnf,nfh->bnh", h, self.w1) + self.b1))
         return torch.tanh(torch.einsum("bnh,nhd->bnd", h, self.w2) + self.b2)
 
@@ -134,9 +122,8 @@ class EncoderBank(nn.Module):
         return out
 
     @classmethod
-    def stack(cls, states: Sequence[dict[str, torch.Tensor]], latent_dim: int, hidden: int,
-              pose_input: bool = False) -> "EncoderBank":
-        bank = cls(len(states), latent_dim, hidden, pose_input=pose_input)
+    def stack(cls, states: Sequence[dict[str, torch.Tensor]], latent_dim: int, hidden: int) -> "EncoderBank":
+        bank = cls(len(states), latent_dim, hidden)
         merged = {k: torch.cat([s[k] for s in states], 0) for k in states[0]}
         bank.load_state_dict(merged)
         return bank
@@ -160,8 +147,7 @@ def squashed_log_density(z: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor)
 class ExpertEnsemble:
     """The N expert intention encoders with their densities: the API the EMTS search uses.
 
-    * ``latents(obs [B,5,84,84] uint8, speed [B] m/s, pose [B,2] | None) -> [B, N, d]`` (one forward
-      for all experts; ``pose`` = env ``info["lane_pose"]``, read by ``pose_input`` encoders only)
+    * ``latents(obs [B,5,84,84] uint8, speed [B] m/s) -> [B, N, d]`` (one forward for all experts)
     * ``log_density(z [B, K, d], latents [B, N, d]) -> [B, N, K]``
     * ``sample(latents [B, N, d], n, generator) -> [B, N, n, d]``
     """
@@ -175,7 +161,6 @@ class ExpertEnsemble:
         self.metadata = metadata or []
 
     num_experts = property(lambda self: self.bank.num_experts)
-    pose_input = property(lambda self: self.bank.pose_input)
     latent_dim = property(lambda self: self.bank.latent_dim)
 
     @classmethod
@@ -183,16 +168,15 @@ class ExpertEnsemble:
         encs = [load_encoder(p) for p in paths]
         if not encs:
             raise UserError("an expert ensemble needs at least one encoder checkpoint")
-        d, h, pose = encs[0].bank.latent_dim, encs[0].bank.hidden, encs[0].bank.pose_input
+        d, h = encs[0].bank.latent_dim, encs[0].bank.hidden
         for p, e in zip(paths, encs):
-            if (e.bank.latent_dim, e.bank.hidden, e.bank.pose_input) != (d, h, pose):
-                raise UserError(f"encoder {p} has latent_dim={e.bank.latent_dim}, hidden={e.bank.hidden}, "
-                                f"pose_input={e.bank.pose_input}; the first has {d}, {h}, {pose}: "
-                                "an ensemble needs one architecture")
+            if (e.bank.latent_dim, e.bank.hidden) != (d, h):
+                raise UserError(f"encoder {p} has latent_dim={e.bank.latent_dim}, hidden={e.bank.hidden}; "
+                                f"the first has {d}, {h}: an ensemble needs one architecture")
         dec = {e.metadata[0].get("decoder_sha") for e in encs}
         if len(dec) > 1:
             raise UserError(f"encoders {list(map(str, paths))} were trained against different skill decoders")
-        bank = EncoderBank.stack([e.bank.expert_state(0) for e in encs], d, h, pose_input=pose)
+        bank = EncoderBank.stack([e.bank.expert_state(0) for e in encs], d, h)
         return cls(bank, torch.cat([e.sigma for e in encs], 0), [e.names[0] for e in encs], [e.metadata[0] for e in encs])
 
     @classmethod
@@ -206,7 +190,7 @@ class ExpertEnsemble:
 
     # -- the search's calls ------------------------------------------------------------------------
     @torch.no_grad()
-    def latents(self, obs, speed, pose=None) -> torch.Tensor:
+    def latents(self, obs, speed) -> torch.Tensor:
         obs = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs)
         speed = torch.as_tensor(speed, dtype=torch.float32).reshape(-1)
         if obs.ndim == 3:
@@ -215,13 +199,7 @@ class ExpertEnsemble:
             raise ValueError(f"observations must be [B, 5, 84, 84], got {tuple(obs.shape)}")
         if speed.numel() == 1 and obs.shape[0] > 1:
             speed = speed.expand(obs.shape[0])
-        if self.pose_input:
-            if pose is None:
-                raise UserError("these expert encoders read the ego's lane pose (pose_input); the caller passed none")
-            pose = torch.as_tensor(np.asarray(pose, np.float32)).reshape(-1, POSE_DIM)
-            if pose.shape[0] == 1 and obs.shape[0] > 1:
-                pose = pose.expand(obs.shape[0], POSE_DIM)
-        return self.bank(obs, speed, pose if self.pose_input else None)
+        return self.bank(obs, speed)
 
     def log_density(self, z: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
         """``log pi_n(z_k | o)``: z ``[B, K, d]``, latents ``[B, N, d]`` -> ``[B, N, K]``."""
@@ -247,8 +225,7 @@ def save_encoder(path: str | Path, bank: EncoderBank, sigma: torch.Tensor, metad
     if bank.num_experts != 1:
         raise ValueError("save one expert per checkpoint")
     tensors = {**bank.state_dict(), "sigma": sigma.reshape(1, bank.latent_dim).float()}
-    meta = {"kind": CHECKPOINT_KIND, "latent_dim": bank.latent_dim, "hidden": bank.hidden,
-            "pose_input": bool(bank.pose_input), **metadata}
+    meta = {"kind": CHECKPOINT_KIND, "latent_dim": bank.latent_dim, "hidden": bank.hidden, **metadata}
     save_checkpoint(path, tensors, meta)
 
 
@@ -258,7 +235,7 @@ def load_encoder(path: str | Path) -> ExpertEnsemble:
 
     tensors, meta = load_checkpoint(path, kind=CHECKPOINT_KIND)
     try:
-        bank = EncoderBank(1, int(meta["latent_dim"]), int(meta["hidden"]), pose_input=bool(meta.get("pose_input", False)))
+        bank = EncoderBank(1, int(meta["latent_dim"]), int(meta["hidden"]))
         sigma = tensors.pop("sigma")
         bank.load_state_dict(tensors)
     except (KeyError, RuntimeError) as exc:
@@ -304,7 +281,6 @@ class Windows:
     scenario: np.ndarray  # str [M]
     seed: np.ndarray  # int [M]
     t: np.ndarray  # int [M]
-    pose: torch.Tensor | None = None  # float32 [M, 2] lane pose at the window start (None: not recorded)
 
     def __len__(self) -> int:
         return int(self.speed.shape[0])
@@ -312,8 +288,7 @@ class Windows:
     def subset(self, idx) -> "Windows":
         idx = np.asarray(idx)
         ti = torch.as_tensor(idx, dtype=torch.long)
-        return Windows(self.obs[ti], self.speed[ti], self.actions[ti], self.scenario[idx], self.seed[idx], self.t[idx],
-                       None if self.pose is None else self.pose[ti])
+        return Windows(self.obs[ti], self.speed[ti], self.actions[ti], self.scenario[idx], self.seed[idx], self.t[idx])
 
 
 def _batched(n: int, bs: int):

@@ -46,7 +46,6 @@ class EncoderAgent:
     @torch.no_grad()
     def act(self, obs: np.ndarray, env) -> np.ndarray:
         speed = float(env.vehicle.speed)
-        pose = env.lane_pose() if self.ensemble.pose_input else None
-        z = self.ensemble.latents(obs[None], torch.tensor([speed]), pose)[:, 0]  # [1, d]
+        z = self.ensemble.latents(obs[None], torch.tensor([speed]))[:, 0]  # [1, d]
         actions, _ = self.decoder.decode(z, torch.tensor([speed]))
         return actions[0].numpy().astype(np.float64)

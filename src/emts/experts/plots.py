@@ -26,7 +26,6 @@ import numpy as np
 import torch
 
 from emts.envs.bev import ego_to_pixel
-from emts.errors import UserError
 
 COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
@@ -46,12 +45,11 @@ def bev_rgb(obs: np.ndarray) -> np.ndarray:
 
 
 def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, stride: int = 5, val_share: float = 0.2):
-    """Validation-split windows of each dataset: obs, speed, actions, label (dataset expert), episode key,
-    step, lane pose (None unless every episode recorded it)."""
+    """Validation-split windows of each dataset: obs, speed, actions, label (dataset expert), episode key."""
     from emts.experts.demos import load_demonstrations
     from emts.experts.train import episode_windows, is_validation
 
-    obs, speed, acts, expert, episode, steps, poses = [], [], [], [], [], [], []
+    obs, speed, acts, expert, episode, steps = [], [], [], [], [], []
     for d in dirs:
         ds = load_demonstrations(d)
         seeds = [s for s in ds.seeds if is_validation(ds.scenario, s, val_share)] or ds.seeds[-1:]
@@ -64,10 +62,8 @@ def _heldout_windows(dirs: Sequence[str], T: int, episodes_per_dataset: int, str
             expert += [ds.expert] * len(t)
             episode += [f"{ds.scenario}:{s}"] * len(t)
             steps.append(t)
-            poses.append(ep["lane_pose"][t] if "lane_pose" in ep else None)
-    pose = None if any(p is None for p in poses) else np.concatenate(poses).astype(np.float32)
     return (np.concatenate(obs), np.concatenate(speed).astype(np.float32), np.concatenate(acts).astype(np.float32),
-            np.array(expert), np.array(episode), np.concatenate(steps), pose)
+            np.array(expert), np.array(episode), np.concatenate(steps))
 
 
 def _project(z: np.ndarray) -> tuple[np.ndarray, list[str]]:
@@ -151,11 +147,8 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     out.mkdir(parents=True, exist_ok=True)
     ens = ExpertEnsemble.load(encoders) if encoders else ExpertEnsemble.load_default()
     dec = resolve_decoder(decoder_path)
-    obs, speed, acts, demo, episode, steps, pose = _heldout_windows(dirs, dec.horizon, episodes_per_dataset)
-    if ens.pose_input and pose is None:
-        raise UserError("these encoders read the lane pose; some datasets were recorded without it")
-    lat = torch.cat([ens.latents(torch.from_numpy(obs[i:i + 256]), torch.from_numpy(speed[i:i + 256]),
-                                 None if pose is None else pose[i:i + 256])
+    obs, speed, acts, demo, episode, steps = _heldout_windows(dirs, dec.horizon, episodes_per_dataset)
+    lat = torch.cat([ens.latents(torch.from_numpy(obs[i:i + 256]), torch.from_numpy(speed[i:i + 256]))
                      for i in range(0, len(obs), 256)]).numpy()  # [M, N, d]
     M, N, d = lat.shape
 

@@ -59,8 +59,6 @@ class EncoderTrainConfig:
     failure_drop_steps: int = param(0, "outcome-aware data: drop training windows that start within this many "
                                     "steps of an episode's end by a crash or leaving the road (0: keep all)", low=0,
                                     high=100000)
-    pose_input: bool = param(False, "the encoder also reads the ego's pose in its lane (lateral offset / lane width, "
-                             "heading error; datasets recorded with lane_pose)")
     seed: int = param(0, "seed of initialisation and batching", low=0)
     threads: int = param(1, "torch CPU threads", low=1, high=256)
 
@@ -112,11 +110,7 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
             o, v, a, t = episode_windows(ep, T, cfg.val_stride if which == "val" else cfg.stride,
                                          cfg.failure_drop_steps if which == "train" else 0)
             if len(t):
-                if cfg.pose_input and "lane_pose" not in ep:
-                    raise UserError(f"episode {s} of {d.root} was recorded without the lane pose that "
-                                    "--train.pose_input reads; collect the dataset again with this emts")
-                pose = ep["lane_pose"][t] if cfg.pose_input else None
-                parts[which].append((o, v, a, np.full(len(t), d.scenario), np.full(len(t), s), t, pose))
+                parts[which].append((o, v, a, np.full(len(t), d.scenario), np.full(len(t), s), t))
             split[d.scenario][which].append(int(s))
             bar.update(1)
     bar.close()
@@ -124,15 +118,12 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
     def cat(items) -> Windows:
         if not items:
             return Windows(torch.zeros((0, 5, 84, 84), dtype=torch.uint8), torch.zeros(0), torch.zeros((0, T, 2)),
-                           np.zeros(0, str), np.zeros(0, int), np.zeros(0, int),
-                           torch.zeros((0, 2)) if cfg.pose_input else None)
+                           np.zeros(0, str), np.zeros(0, int), np.zeros(0, int))
         return Windows(torch.from_numpy(np.concatenate([i[0] for i in items])),
                        torch.from_numpy(np.concatenate([i[1] for i in items]).astype(np.float32)),
                        torch.from_numpy(np.concatenate([i[2] for i in items]).astype(np.float32)),
                        np.concatenate([i[3] for i in items]), np.concatenate([i[4] for i in items]),
-                       np.concatenate([i[5] for i in items]),
-                       torch.from_numpy(np.concatenate([i[6] for i in items]).astype(np.float32)) if cfg.pose_input
-                       else None)
+                       np.concatenate([i[5] for i in items]))
 
     train, val = cat(parts["train"]), cat(parts["val"])
     if len(train) == 0 and require_train:
@@ -146,7 +137,7 @@ def load_windows(dirs: Sequence[str | Path], T: int, cfg: EncoderTrainConfig, pr
 def predict(bank, w: Windows, bs: int = 512) -> torch.Tensor:
     """Latents ``[M, d]`` of a one-expert bank on windows."""
     bank.eval()
-    out = [bank(w.obs[s], w.speed[s], None if w.pose is None else w.pose[s])[:, 0] for s in _batched(len(w), bs)]
+    out = [bank(w.obs[s], w.speed[s])[:, 0] for s in _batched(len(w), bs)]
     return torch.cat(out) if out else torch.zeros((0, bank.latent_dim))
 
 
@@ -207,7 +198,7 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
     setup_torch(cfg.threads)
     torch.manual_seed(cfg.seed)
     decoder = freeze_decoder(decoder)
-    bank = EncoderBank(1, decoder.latent_dim, cfg.hidden, cfg.dropout, pose_input=cfg.pose_input)
+    bank = EncoderBank(1, decoder.latent_dim, cfg.hidden, cfg.dropout)
     opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, -(-len(train) // cfg.batch_size))
     total = cfg.epochs * steps_per_epoch
@@ -227,10 +218,8 @@ def train_encoder(train: Windows, val: Windows, decoder, cfg: EncoderTrainConfig
             obs = train.obs[idx]
             if cfg.shift_px:
                 dy, dx = (int(v) for v in torch.randint(-cfg.shift_px, cfg.shift_px + 1, (2,), generator=g))
-                if cfg.pose_input:
-                    dx = 0  # a sideways shift is a lateral offset the pose input contradicts
                 obs = torch.roll(obs, (dy, dx), dims=(2, 3))
-            z = bank(obs, train.speed[idx], None if train.pose is None else train.pose[idx])[:, 0]
+            z = bank(obs, train.speed[idx])[:, 0]
             per_window = (decoder.actions(z, train.speed[idx]) - train.actions[idx]).pow(2).mean((-1, -2))
             w = weights[idx]
             loss = (w * per_window).sum() / w.sum().clamp_min(1e-8)

@@ -142,7 +142,7 @@ class LatentSkillAdapter(_ContinuousAdapter):
         last slots, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
         here the network and the experts draw the samples and give the densities)."""
         speeds = obs.speed  # [B] m/s
-        latents = self.experts.latents(obs.image, speeds, obs.lane_pose)  # [B, N, d]
+        latents = self.experts.latents(obs.image, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
         prims = self.primitives(params.primitive_throttles).latents(speeds.numpy()) if params.primitive_children else None

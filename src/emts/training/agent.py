@@ -44,12 +44,6 @@ def current_speed(env) -> float:
         return 0.0
 
 
-def current_lane_pose(env) -> np.ndarray | None:
-    """``[1, 2]`` lane pose of an env (or a wrapper of one) with ``lane_pose()``, else None (the toy task)."""
-    fn = getattr(env, "lane_pose", None) or getattr(getattr(env, "unwrapped", None), "lane_pose", None)
-    return None if fn is None else np.asarray(fn(), np.float32)[None]
-
-
 def current_progress(env) -> np.ndarray:
     """``[time left, route left]`` (:func:`emts.observation.progress_of`) of an env (or a
     Gymnasium wrapper of one) with ``progress_info()``: DrivingEnv, the toy env."""
@@ -85,8 +79,7 @@ class TrainedAgent:
         from emts.observation import batched
 
         progress = current_progress(env)[None] if self.actor.net.config.progress_input else None
-        plan = self.actor.plan(batched(np.asarray(obs)[None], [current_speed(env)], progress, current_lane_pose(env)),
-                               self.params)
+        plan = self.actor.plan(batched(np.asarray(obs)[None], [current_speed(env)], progress), self.params)
         return plan.env_actions[0]
 
 

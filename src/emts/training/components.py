@@ -43,7 +43,7 @@ class ExpertEnsembleLike(Protocol):
     num_experts: int
     latent_dim: int
 
-    def latents(self, obs: Tensor, speed: Tensor | None = None, pose: Tensor | None = None) -> Tensor: ...
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor: ...
 
     def log_density(self, z: Tensor, latents: Tensor) -> Tensor: ...
 
@@ -116,8 +116,7 @@ class BoxGaussianExperts:
         self.num_experts = len(std)
         self.latent_dim = latent_dim
 
-    def latents(self, obs: Tensor, speed: Tensor | None = None,
-                pose: Tensor | None = None) -> Tensor:  # pragma: no cover - abstract
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _bounds(self, mu: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
@@ -172,7 +171,7 @@ class ConstantExperts(BoxGaussianExperts):
         out = [grid[torch.argmin((thr - t).abs() + 3.0 * steer)] for t in self.THROTTLES]
         return torch.stack(out).clamp(-0.999, 0.999)
 
-    def latents(self, obs: Tensor, speed: Tensor | None = None, pose: Tensor | None = None) -> Tensor:
+    def latents(self, obs: Tensor, speed: Tensor | None = None) -> Tensor:
         return self._latents.unsqueeze(0).expand(obs.shape[0], -1, -1).clone()
 
 

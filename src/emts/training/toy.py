@@ -139,7 +139,7 @@ class ToyExperts(BoxGaussianExperts):
         self._throttle = (0.4, 0.7, 1.0)
         self._gain = (0.7, 1.0, 1.5)
 
-    def latents(self, obs, speed=None, pose=None) -> torch.Tensor:
+    def latents(self, obs, speed=None) -> torch.Tensor:
         state = decode_obs(obs, self.cfg)
         out = [good_latent(state, self._throttle[i], self._gain[i]) + self._offset[i] for i in range(3)]
         return torch.stack(out, dim=1).clamp(-0.999, 0.999)  # [B, 3, 3]
