@@ -65,3 +65,31 @@ def test_every_command_has_working_help(capsys):
             build_parser().parse_args([*cmd, "--help"])
         assert exit_info.value.code == 0, cmd
         assert "usage:" in capsys.readouterr().out, cmd
+
+
+def test_report_resumes_and_adds_rows(tmp_path):
+    """`emts report` writes its table after every row; a rerun drives only the missing rows, and
+    one with other env settings drives that scenario again."""
+    common = ("report", "--scenarios", "highway", "--episodes", "1", "--workers", "1", "--env.time_limit", "20",
+              "--out", str(tmp_path))
+    r = run_cli(*common, "--policies", "constant")
+    assert r.returncode == 0, r.stderr
+    first = json.loads((tmp_path / "report.json").read_text())
+    assert [(row["scenario"], row["policy"], row["env_steps"]) for row in first["rows"]] == [("highway", "constant", 20)]
+    assert first["rows"][0]["protocol"] == "strict" and first["rows"][0]["maps"] == "heldout"
+    r = run_cli(*common, "--policies", "constant", "follower")
+    assert r.returncode == 0, r.stderr
+    second = json.loads((tmp_path / "report.json").read_text())
+    assert [row["policy"] for row in second["rows"]] == ["constant", "follower"]
+    assert second["rows"][0] == first["rows"][0]  # kept, not driven again (steps_per_second would differ)
+    md = (tmp_path / "report.md").read_text()
+    assert "| highway | strict | heldout | follower |" in md and "out of road" in md
+    matrix = (tmp_path / "drivers.md").read_text().splitlines()
+    assert matrix[0] == "| driver | highway: held-out maps |" and matrix[3].startswith("| constant | **0.00** / ")
+    r = run_cli(*common[:-4], "--env.time_limit", "15", "--out", str(tmp_path), "--policies", "constant")
+    assert r.returncode == 0, r.stderr
+    third = json.loads((tmp_path / "report.json").read_text())
+    assert [(row["policy"], row["env_steps"]) for row in third["rows"]] == [("constant", 15)]
+    (tmp_path / "report.json").write_text("{not json")
+    r = run_cli(*common, "--policies", "constant")
+    assert r.returncode != 0 and "not a report" in r.stderr and "Traceback" not in r.stderr

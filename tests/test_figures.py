@@ -88,6 +88,10 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     assert "| roundabout | follower | curves | paper | 24 | 0.75 | 0.90 | 0.12 | 0.00 | 0.12 |" in md
     assert "| roundabout | follower | heldout_maps | heldout | 24 | 0.25 | 0.60 | - | - | - |" in md
     assert "| roundabout | emts | heldout_maps | 2 | 48 | 0.12 (0.00-0.25) | 0.50 |" in md
+    drivers = (out / "drivers.md").read_text().splitlines()  # a row per driver, a column per map set
+    assert drivers[0] == "| driver | roundabout: paper maps | roundabout: held-out maps | roundabout: maps ? |"
+    assert drivers[2] == "| expert-aggressive | – | – | **0.50** / 0.80 / – / – / – |"
+    assert drivers[3] == "| follower | **0.75** / 0.90 / 0.12 / 0.00 / 0.12 | **0.25** / 0.60 / – / – / – | – |"
     (tmp_path / "bad.json").write_text(json.dumps({"table": {}}))
     assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(tmp_path / "bad.json")]) != 0
     assert "neither" in capsys.readouterr().err

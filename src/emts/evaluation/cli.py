@@ -54,31 +54,78 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def report_markdown(rows: list[dict], episodes: int, seed: int) -> str:
+    """The drivers' table: one row per (scenario, policy), every outcome rate."""
+    from emts.experiments.references import policy_label
+
+    lines = ["# Drivers alone", "", f"{episodes} evaluation episodes per row (seed offset {seed}); "
+             "the env settings are in run_info.json.", "",
+             "| scenario | protocol | maps | driver | success | completion | crash | out of road | timeout | "
+             "mean return | km/h |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r.get('protocol', '')} | {r.get('maps', '')} | {policy_label(r['policy'])} | "
+                     f"{r['success_rate']:.2f} | {r['completion_rate']:.2f} | {r['crash_rate']:.2f} | "
+                     f"{r['out_of_road_rate']:.2f} | {r['timeout_rate']:.2f} | {r['mean_return']:.1f} | "
+                     f"{r['mean_speed_kmh']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def cmd_report(args) -> int:
-    """Evaluate the built-in drivers on every scenario and write a Markdown + JSON report."""
-    from emts.envs.config import SCENARIOS
+    """Evaluate drivers on each scenario and write a Markdown + JSON report.
+
+    The report is rewritten after every row, and a rerun with the same episodes, seed and env
+    settings keeps the rows it holds and drives only the missing ones (an interrupted report
+    resumes; another ``--policies`` adds rows)."""
+    import json
+    from dataclasses import asdict
+
+    from emts.errors import UserError
     from emts.evaluation.evaluate import EvalRequest, evaluate
+    from emts.evaluation.figures import drivers_matrix, load_references
+    from emts.experiments.references import maps_label
     from emts.utils.io import atomic_write_json, atomic_write_text
     from emts.utils.run_info import write_run_info
 
+    if args.episodes < 1:
+        raise UserError("--episodes must be at least 1")
     out = Path(args.out)
-    rows = []
-    for scenario in SCENARIOS:
-        cfg = load_env_config(args, scenario)
+    configs = {s: load_env_config(args, s) for s in args.scenarios}
+    settings = {"episodes": args.episodes, "seed": args.seed,  # as JSON reads it back, to compare with a rerun
+                "env": json.loads(json.dumps({s: asdict(c) for s, c in configs.items()}, default=str))}
+    rows: list[dict] = []
+    envs = dict(settings["env"])  # per scenario: the settings its rows were driven with
+    if (out / "report.json").is_file():
+        try:
+            old = json.loads((out / "report.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{out / 'report.json'}: not a report ({exc}); move it away to start again") from None
+        if not isinstance(old, dict) or "rows" not in old:
+            raise UserError(f"{out / 'report.json'}: written by an older emts; move it away to start again")
+        if old.get("episodes") == args.episodes and old.get("seed") == args.seed:
+            old_envs = old.get("env", {})
+            # keep rows of other scenarios as they are, and rows of these scenarios driven with the same settings
+            rows = [r for r in old["rows"] if r["scenario"] not in envs or old_envs.get(r["scenario"]) == envs[r["scenario"]]]
+            envs = {**{r["scenario"]: old_envs[r["scenario"]] for r in rows if r["scenario"] in old_envs}, **envs}
+    done = {(r["scenario"], r["policy"]) for r in rows}
+
+    def save() -> None:
+        atomic_write_json(out / "report.json", {**settings, "env": envs, "rows": rows})
+        atomic_write_text(out / "report.md", report_markdown(rows, args.episodes, args.seed))
+        atomic_write_text(out / "drivers.md", drivers_matrix(load_references([str(out / "report.json")])) + "\n")
+
+    for scenario, cfg in configs.items():
         for policy in args.policies:
+            if (scenario, policy) in done:
+                continue
             summary, _ = evaluate(EvalRequest(cfg, policy, args.episodes, args.seed, args.workers))
-            rows.append(summary)
-    lines = ["# Built-in drivers", "", f"{args.episodes} held-out episodes per cell, seed {args.seed}.", "",
-             "| scenario | policy | success | completion | crash | out of road | timeout | mean return | km/h |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        lines.append(f"| {r['scenario']} | {r['policy']} | {r['success_rate']:.2f} | {r['completion_rate']:.2f} | "
-                     f"{r['crash_rate']:.2f} | {r['out_of_road_rate']:.2f} | {r['timeout_rate']:.2f} | "
-                     f"{r['mean_return']:.1f} | {r['mean_speed_kmh']:.1f} |")
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    atomic_write_json(out / "report.json", rows)
-    write_run_info(out, None, args.seed, policies=args.policies, episodes=args.episodes)
-    print("\n".join(lines))
+            rows.append({**summary, "scenario": scenario, "policy": policy, "protocol": cfg.protocol,
+                         "maps": maps_label(cfg)})
+            done.add((scenario, policy))
+            save()
+    save()
+    write_run_info(out, None, args.seed, policies=args.policies, episodes=args.episodes, env=envs)
+    print(report_markdown(rows, args.episodes, args.seed), end="")
     print(f"\nwrote {out / 'report.md'}")
     return 0
 
@@ -187,8 +234,10 @@ def register(sub) -> None:
     _add_env_flags(p)
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("report", help="evaluate the built-in drivers on all three scenarios, write a report")
-    p.add_argument("--policies", nargs="+", default=["idm", "ppo-expert", "constant"])
+    p = sub.add_parser("report", help="drivers alone on each scenario: a Markdown + JSON table (resumable)")
+    p.add_argument("--policies", nargs="+", default=["expert-normal", "expert-aggressive", "expert-cruise", "follower"])
+    p.add_argument("--scenarios", nargs="+", default=["highway", "roundabout", "intersection"],
+                   help="scenarios, in order (default all three)")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)

@@ -154,7 +154,9 @@ def _reference_rows(obj, path: Path) -> list[dict]:
         return [obj["summary"]]
     if isinstance(obj, dict) and isinstance(obj.get("references"), list):  # emts experiment references
         return obj["references"]
-    if isinstance(obj, list) and all(isinstance(r, dict) for r in obj):  # emts report
+    if isinstance(obj, dict) and isinstance(obj.get("rows"), list):  # emts report
+        return obj["rows"]
+    if isinstance(obj, list) and all(isinstance(r, dict) for r in obj):  # a list of evaluation summaries
         return obj
     raise UserError(f"reference file {path} is neither an `emts evaluate` evaluation.json nor a list of "
                     "evaluation summaries")
@@ -357,6 +359,38 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+DRIVER_ORDER = ("expert-normal", "expert-aggressive", "expert-cruise", "follower")
+MAPS_ORDER = ("paper", "heldout")
+
+
+def drivers_matrix(references: list[Reference]) -> str:
+    """The drivers alone as one Markdown matrix: a row per driver, a column per (scenario, map set),
+    each cell ``success / completion / crash / out of road / timeout``."""
+    from emts.experiments.references import policy_label
+
+    def rank(name: str, order: tuple[str, ...]) -> tuple[int, str]:
+        return (order.index(name) if name in order else len(order), name)
+
+    cells = {(policy_label(r.policy), r.scenario, r.maps or "-"): r for r in references}
+    columns = sorted({(s, m) for _, s, m in cells}, key=lambda c: (rank(c[0], SCENARIO_ORDER), rank(c[1], MAPS_ORDER)))
+    drivers = sorted({d for d, _, _ in cells}, key=lambda d: rank(d, DRIVER_ORDER))
+    names = {"paper": "paper maps", "heldout": "held-out maps", "-": "maps ?"}
+
+    def cell(r: Reference | None) -> str:
+        if r is None:
+            return "–"
+        rest = ["–" if v is None else f"{v:.2f}" for v in (r.crash_rate, r.out_of_road_rate, r.timeout_rate)]
+        return " / ".join([f"**{r.success_rate:.2f}**", f"{r.completion_rate:.2f}", *rest])
+
+    lines = ["| driver | " + " | ".join(f"{s}: {names.get(m, m)}" for s, m in columns) + " |",
+             "| --- |" + " --- |" * len(columns)]
+    lines += [f"| {d} | " + " | ".join(cell(cells.get((d, s, m))) for s, m in columns) + " |" for d in drivers]
+    episodes = sorted({r.episodes for r in references})
+    lines += ["", "Each cell: **success** / completion / crash / out of road / timeout, "
+                  f"{'/'.join(map(str, episodes))} episodes; –: not driven."]
+    return "\n".join(lines)
+
+
 def cmd_figures(args) -> int:
     from emts.utils.io import atomic_write_json, atomic_write_text
 
@@ -376,6 +410,8 @@ def cmd_figures(args) -> int:
     text = markdown_table(rows)
     atomic_write_text(out / "comparison.md", text + "\n")
     atomic_write_json(out / "comparison.json", rows)
+    if references:
+        atomic_write_text(out / "drivers.md", drivers_matrix(references) + "\n")
     print(text)
     print(f"\nwrote {out / 'comparison.png'}")
     return 0

@@ -45,7 +45,7 @@ def policy_label(policy: str) -> str:
     """``encoder:<set>/<expert>`` for an encoder file (its folder names the set: dagger, paper, ...)."""
     if policy.startswith("encoder:"):
         p = Path(policy.split(":", 1)[1])
-        return f"encoder:{p.parent.name}/{p.stem}"
+        return f"encoder:{p.parent.name}/{p.stem}" if p.parent.name else policy
     return policy
 
 
