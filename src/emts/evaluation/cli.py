@@ -124,7 +124,7 @@ def cmd_report(args) -> int:
             done.add((scenario, policy))
             save()
     save()
-    write_run_info(out, None, args.seed, policies=args.policies, episodes=args.episodes, env=envs)
+    write_run_info(out, None, args.seed, policies=sorted({r["policy"] for r in rows}), episodes=args.episodes, env=envs)
     print(report_markdown(rows, args.episodes, args.seed), end="")
     print(f"\nwrote {out / 'report.md'}")
     return 0
