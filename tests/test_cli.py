@@ -93,3 +93,24 @@ def test_report_resumes_and_adds_rows(tmp_path):
     (tmp_path / "report.json").write_text("{not json")
     r = run_cli(*common, "--policies", "constant")
     assert r.returncode != 0 and "not a report" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_demo_drivers_drives_every_scenario(tmp_path, monkeypatch):
+    """`emts demo --drivers` goes through `emts report` (every scenario, its four drivers); the
+    driving itself is stubbed here, `test_report_resumes_and_adds_rows` drives for real."""
+    from emts.cli import main
+    import emts.evaluation.evaluate as ev
+
+    driven = []
+
+    def fake_evaluate(req):
+        driven.append((req.env.scenario, req.policy, req.episodes))
+        return {"scenario": req.env.scenario, "policy": req.policy, "episodes": req.episodes, "success_rate": 0.5,
+                "completion_rate": 0.75, "crash_rate": 0.25, "out_of_road_rate": 0.0, "timeout_rate": 0.25,
+                "mean_return": 1.0, "mean_speed_kmh": 20.0}, []
+
+    monkeypatch.setattr(ev, "evaluate", fake_evaluate)
+    assert main(["demo", "--drivers", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    assert [s for s, _, _ in driven] == ["highway"] * 4 + ["roundabout"] * 4 + ["intersection"] * 4
+    assert {p for _, p, _ in driven} == {"idm", "ppo-expert", "expert-aggressive", "constant"}
+    assert "| intersection | strict | heldout | constant | 0.50 | 0.75 |" in (tmp_path / "report.md").read_text()

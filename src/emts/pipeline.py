@@ -11,10 +11,11 @@ from __future__ import annotations
 
 def cmd_demo(args) -> int:
     if args.drivers:
+        from emts.envs.config import SCENARIOS
         from emts.evaluation.cli import cmd_report
 
         args.policies = ["idm", "ppo-expert", "expert-aggressive", "constant"]
-        args.seed = 0
+        args.scenarios, args.seed = list(SCENARIOS), 0
         return cmd_report(args)
     from emts.training.demo import run_demo
 
