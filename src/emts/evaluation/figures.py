@@ -359,7 +359,7 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-DRIVER_ORDER = ("expert-normal", "expert-aggressive", "expert-cruise", "follower")
+DRIVER_ORDER = ("expert-normal", "expert-aggressive", "expert-cruise", "follower", "idm", "expert-ppo", "random", "constant")
 MAPS_ORDER = ("paper", "heldout")
 
 
