@@ -82,7 +82,7 @@ def cmd_report(args) -> int:
 
     from emts.errors import UserError
     from emts.evaluation.evaluate import EvalRequest, evaluate
-    from emts.evaluation.figures import drivers_matrix, load_references
+    from emts.evaluation.figures import drivers_matrix, references_from_rows
     from emts.experiments.references import maps_label
     from emts.utils.io import atomic_write_json, atomic_write_text
     from emts.utils.run_info import write_run_info
@@ -112,7 +112,7 @@ def cmd_report(args) -> int:
     def save() -> None:
         atomic_write_json(out / "report.json", {**settings, "env": envs, "rows": rows})
         atomic_write_text(out / "report.md", report_markdown(rows, args.episodes, args.seed))
-        atomic_write_text(out / "drivers.md", drivers_matrix(load_references([str(out / "report.json")])) + "\n")
+        atomic_write_text(out / "drivers.md", drivers_matrix(references_from_rows(rows, str(out / "report.json"))) + "\n")
 
     for scenario, cfg in configs.items():
         for policy in args.policies:

@@ -182,15 +182,22 @@ def load_references(paths: list[str]) -> list[Reference]:
             obj = json.loads(f.read_text())
         except (OSError, ValueError):
             raise UserError(f"reference file {f} is unreadable or not JSON") from None
-        for r in _reference_rows(obj, f):
-            try:
-                out.append(Reference(str(r["scenario"]), str(r["policy"]), int(r.get("episodes", 0)),
-                                     float(r["success_rate"]), float(r["completion_rate"]), str(f),
-                                     str(r.get("evaluation", "")), str(r.get("maps", "")),
-                                     *(_optional_rate(r, k) for k in ("crash_rate", "out_of_road_rate", "timeout_rate"))))
-            except (KeyError, TypeError, ValueError):
-                raise UserError(f"reference file {f}: each summary needs scenario, policy, success_rate and "
-                                "completion_rate") from None
+        out += references_from_rows(_reference_rows(obj, f), str(f))
+    return out
+
+
+def references_from_rows(rows: list[dict], source: str) -> list[Reference]:
+    """Evaluation summaries (dicts with scenario, policy and the outcome rates) as references."""
+    out = []
+    for r in rows:
+        try:
+            out.append(Reference(str(r["scenario"]), str(r["policy"]), int(r.get("episodes", 0)),
+                                 float(r["success_rate"]), float(r["completion_rate"]), source,
+                                 str(r.get("evaluation", "")), str(r.get("maps", "")),
+                                 *(_optional_rate(r, k) for k in ("crash_rate", "out_of_road_rate", "timeout_rate"))))
+        except (KeyError, TypeError, ValueError):
+            raise UserError(f"reference file {source}: each summary needs scenario, policy, success_rate and "
+                            "completion_rate") from None
     return out
 
 
