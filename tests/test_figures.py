@@ -95,3 +95,12 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     (tmp_path / "bad.json").write_text(json.dumps({"table": {}}))
     assert main(["figures", str(tmp_path / "res"), "--out", str(out), "--reference", str(tmp_path / "bad.json")]) != 0
     assert "neither" in capsys.readouterr().err
+
+
+def test_policy_label_names_an_encoder_by_its_set():
+    """A file's folder names the set; a shipped name (no folder) keeps the name that selects it."""
+    from emts.experiments.references import policy_label
+
+    assert policy_label("encoder:/x/src/emts/assets/experts/dagger/expert-normal.safetensors") == "encoder:dagger/expert-normal"
+    assert policy_label("encoder:expert-normal") == "encoder:expert-normal"
+    assert policy_label("follower") == "follower"
