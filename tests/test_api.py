@@ -8,6 +8,7 @@ import json
 import re
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,18 @@ def untrained_highway_checkpoint(path: Path, simulations: int = 4, algo: str = "
 
 
 def run_example(code: str) -> list[str]:
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    """Run the example in a fresh interpreter. It died once in CI from SIGSEGV (-11) with nothing
+    printed and has not been reproduced in 30 fresh runs, so one death by a signal is retried;
+    faulthandler and unbuffered output (-X faulthandler -u) show where it died if it happens
+    again, and an ordinary error or a second signal still fails."""
+    command = [sys.executable, "-X", "faulthandler", "-u", "-c", code]
+    r = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    if r.returncode < 0:
+        first = r
+        r = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, f"signal {-first.returncode}, then rc {r.returncode}:\n{first.stderr[-2000:]}\n{r.stderr[-2000:]}"
+        warnings.warn(f"the example died from signal {-first.returncode} once; stdout {first.stdout[-300:]!r}, "
+                      f"stderr {first.stderr[-1500:]!r}")
     assert r.returncode == 0, r.stderr[-3000:]
     return r.stdout.strip().splitlines()
 

@@ -158,6 +158,7 @@ def step_kernel(
     sel_action,  # [B] int32: child index expanded
     sel_expand,  # [B] bool: a new node is created from the recurrent output
     sel_leaf,  # [B] int32: leaf re-evaluated without expansion (terminal / max depth)
+    root_force,  # [B] int32: root child the next simulation must take (Gumbel root), -1 = pUCT
     # recurrent output of the previous selection (read if do_backup)
     out_reward,  # [B] float64
     out_discount,  # [B] float64
@@ -232,9 +233,12 @@ def step_kernel(
             parent = 0
             action = 0
             while True:
-                a = _select_child(b, node, children_prior, children_valid, children_visits, children_rewards,
-                                  children_discounts, children_values, node_values, min_max, c1, c2,
-                                  norm_mode, fill_mode)
+                if node == 0 and root_force[b] >= 0:
+                    a = root_force[b]
+                else:
+                    a = _select_child(b, node, children_prior, children_valid, children_visits, children_rewards,
+                                      children_discounts, children_values, node_values, min_max, c1, c2,
+                                      norm_mode, fill_mode)
                 if a < 0:  # no valid child: re-evaluate the node itself
                     leaf = node
                     break

@@ -19,6 +19,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from emts.search import gumbel as gumbel_root
 from emts.search import kernels
 from emts.search.priors import add_dirichlet_noise, masked_softmax
 from emts.search.types import RecurrentOutput, RootOutput, SearchOutput, SearchSettings, Tree
@@ -89,7 +90,9 @@ def search(
     rng: np.random.Generator,
     params: Any = None,
 ) -> SearchOutput:
-    """Run ``settings.num_simulations`` pUCT simulations from each of the B roots.
+    """Run ``settings.num_simulations`` simulations from each of the B roots (pUCT below the
+    root; at the root pUCT or, with ``settings.root_selection == "gumbel"``, Gumbel MuZero's
+    sequential halving, see ``emts.search.gumbel``).
 
     ``root.prior_logits`` are softmax-normalised over the valid children (pass e.g.
     ``log P_adj`` from ``emts_root_prior`` for EMTS, or ``sampled_muzero_prior`` logits);
@@ -114,7 +117,13 @@ def search(
     valid = _valid_or_ones(root.valid, (batch, k))
 
     prior = masked_softmax(logits, valid)
-    if settings.root_exploration_fraction > 0.0:
+    use_gumbel = settings.root_selection == "gumbel"
+    if use_gumbel:  # the Gumbel noise is the root's exploration: no Dirichlet noise on top
+        with np.errstate(divide="ignore"):
+            log_prior = np.where(valid, np.log(prior), -np.inf)
+        noise = rng.gumbel(size=(batch, k)) * float(settings.gumbel_scale) if settings.gumbel_scale > 0 else np.zeros((batch, k))
+        noise = np.where(valid, noise, 0.0)
+    elif settings.root_exploration_fraction > 0.0:
         prior = add_dirichlet_noise(prior, rng, settings.root_dirichlet_alpha, settings.root_exploration_fraction, valid)
     prior = np.ascontiguousarray(prior, dtype=np.float64)
 
@@ -130,6 +139,7 @@ def search(
     sel_action = np.zeros(batch, dtype=np.int32)
     sel_expand = np.zeros(batch, dtype=np.bool_)
     sel_leaf = np.zeros(batch, dtype=np.int32)
+    root_force = np.full(batch, -1, dtype=np.int32)
     # placeholders for the first call (no backup yet)
     out = (np.zeros(batch), np.ones(batch), np.zeros((batch, k)), np.zeros(batch),
            np.zeros((batch, k, a_dim), dtype=np.float32), np.ones((batch, k), dtype=np.bool_),
@@ -138,20 +148,37 @@ def search(
               _NORM[settings.normalization], _FILL[settings.unvisited_value],
               int(settings.max_depth) if settings.max_depth is not None else n_nodes + 1)
 
+    def sigma_q() -> np.ndarray:  # [B, K] Gumbel's transformed completed Q of the root children
+        return gumbel_root.completed_q(_root_q(tree), tree.children_visits[:, 0, :], prior, valid,
+                                       tree.node_raw_values[:, 0])
+
     for sim in range(s_count + 1):
         in_action = np.empty((batch, a_dim), dtype=np.float32)
         in_emb = np.empty((batch, d), dtype=np.float32)
-        kernels.step_kernel(*tree, sel_parent, sel_action, sel_expand, sel_leaf, *out, in_action, in_emb,
-                            sim > 0, sim < s_count, *consts)
+        if use_gumbel:  # back up first: the next root child depends on the Q values it brings
+            if sim > 0:
+                kernels.step_kernel(*tree, sel_parent, sel_action, sel_expand, sel_leaf, root_force, *out,
+                                    in_action, in_emb, True, False, *consts)
+            if sim < s_count:
+                root_force[:] = gumbel_root.root_child(sim, s_count, int(settings.max_considered), noise, log_prior,
+                                                       sigma_q(), tree.children_visits[:, 0, :], valid)
+                kernels.step_kernel(*tree, sel_parent, sel_action, sel_expand, sel_leaf, root_force, *out,
+                                    in_action, in_emb, False, True, *consts)
+        else:
+            kernels.step_kernel(*tree, sel_parent, sel_action, sel_expand, sel_leaf, root_force, *out,
+                                in_action, in_emb, sim > 0, sim < s_count, *consts)
         if sim == s_count:
             break
         rec, new_emb = recurrent_fn(params, rng, in_action, in_emb.reshape((batch,) + emb_shape))
         out = _check_recurrent(rec, new_emb, batch, k, a_dim, d)
 
     visits = tree.children_visits[:, 0, :].copy()
-    root_q = np.where(visits > 0,
-                      tree.children_rewards[:, 0, :] + tree.children_discounts[:, 0, :] * tree.children_values[:, 0, :],
-                      0.0)
+    root_q = np.where(visits > 0, _root_q(tree), 0.0)
+    chosen = improved = None
+    if use_gumbel:
+        sq = sigma_q()
+        chosen = gumbel_root.final_choice(noise, log_prior, sq, visits, valid)
+        improved = gumbel_root.improved_policy(log_prior, sq, valid)
     return SearchOutput(
         visit_counts=visits,
         root_q=root_q,
@@ -160,16 +187,28 @@ def search(
         root_prior=prior,
         root_valid=valid,
         tree=tree,
+        chosen=chosen,
+        improved_policy=improved,
     )
+
+
+def _root_q(tree: Tree) -> np.ndarray:
+    """Edge Q [B, K] of the root children (meaningful where visited)."""
+    return tree.children_rewards[:, 0, :] + tree.children_discounts[:, 0, :] * tree.children_values[:, 0, :]
 
 
 def select_action(output: SearchOutput, temperature: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """Child index per root ([B] int64) from the root visit counts.
 
+    A Gumbel search has already chosen (``output.chosen``: its Gumbel noise is the exploration,
+    so ``temperature`` is ignored).
+
     ``temperature == 0``: the most visited child; ties go to the higher Q, then to the lower
     index. ``temperature > 0``: sample with probability ``N^(1/T) / sum N^(1/T)`` (needs
     ``rng``). A root whose children are all unvisited falls back to its prior.
     """
+    if output.chosen is not None:
+        return np.asarray(output.chosen, dtype=np.int64)
     visits = np.asarray(output.visit_counts)
     valid = np.asarray(output.root_valid, dtype=bool)
     counts = np.where(valid, visits, -1)

@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 NORMALIZATIONS = ("tree", "node", "none")
+ROOT_SELECTIONS = ("puct", "gumbel")
 UNVISITED_VALUES = ("zero", "parent")
 
 
@@ -87,6 +88,8 @@ class SearchOutput(NamedTuple):
     root_prior: np.ndarray  # [B, K] float64: root prior used by pUCT (after Dirichlet noise)
     root_valid: np.ndarray  # [B, K] bool: root children that exist
     tree: Tree  # the whole tree, for inspection
+    chosen: np.ndarray | None = None  # [B] int64: the Gumbel root's action (None with a pUCT root)
+    improved_policy: np.ndarray | None = None  # [B, K] float64: softmax(logits + sigma(completed q)) (Gumbel)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +105,10 @@ class SearchSettings:
       the prior term.)
     * ``unvisited_value``: normalised Q of an unvisited child: ``"zero"`` (MuZero) or
       ``"parent"`` (the parent's mean value, normalised like any Q; mctx).
+    * ``root_selection``: ``"puct"`` (MuZero) or ``"gumbel"`` (Gumbel MuZero's root: the
+      ``max_considered`` best children by ``g + logits``, ``g ~ gumbel_scale * Gumbel(0, 1)``,
+      share the simulations by sequential halving and the search itself picks the action,
+      ``SearchOutput.chosen``; Dirichlet noise is not added). ``gumbel_scale`` 0 = greedy.
     * ``max_depth``: most edges one simulation descends (None = unlimited). An already
       expanded node reached at ``max_depth`` is re-evaluated with its stored network value.
     * ``root_dirichlet_alpha`` / ``root_exploration_fraction``: root noise
@@ -120,6 +127,9 @@ class SearchSettings:
     value_bounds: tuple[float, float] | None = None
     unvisited_value: str = "zero"
     max_depth: int | None = None
+    root_selection: str = "puct"
+    max_considered: int = 16  # m (Gumbel MuZero / mctx default)
+    gumbel_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if int(self.num_simulations) < 1:
@@ -140,5 +150,11 @@ class SearchSettings:
             raise ValueError(f"unvisited_value must be one of {UNVISITED_VALUES}, got {self.unvisited_value!r}")
         if self.value_bounds is not None and not float(self.value_bounds[0]) <= float(self.value_bounds[1]):
             raise ValueError(f"value_bounds must be (low, high) with low <= high, got {self.value_bounds}")
+        if self.root_selection not in ROOT_SELECTIONS:
+            raise ValueError(f"root_selection must be one of {ROOT_SELECTIONS}, got {self.root_selection!r}")
+        if int(self.max_considered) < 1:
+            raise ValueError(f"max_considered must be >= 1, got {self.max_considered}")
+        if float(self.gumbel_scale) < 0.0:
+            raise ValueError(f"gumbel_scale must be >= 0, got {self.gumbel_scale}")
         if self.max_depth is not None and int(self.max_depth) < 1:
             raise ValueError(f"max_depth must be >= 1 or None, got {self.max_depth}")

@@ -85,10 +85,11 @@ class Actor:
             speeds, params, progress = params, (legacy[0] if legacy else ActParams()), (legacy[1] if len(legacy) > 1 else None)
             obs = batched(obs, speeds, progress)
         settings = self.settings
-        if not params.noise and settings.root_exploration_fraction > 0.0:
+        if not params.noise and (settings.root_exploration_fraction > 0.0 or settings.gumbel_scale > 0.0):
             import dataclasses
 
-            settings = dataclasses.replace(settings, root_exploration_fraction=0.0)
+            # evaluation: no root noise, and a Gumbel root picks greedily (g = 0)
+            settings = dataclasses.replace(settings, root_exploration_fraction=0.0, gumbel_scale=0.0)
         was_training = self.net.training
         self.net.eval()
         with torch.inference_mode():
@@ -139,4 +140,5 @@ def search_settings(cfg, adapter: ActionAdapter) -> SearchSettings:
     return SearchSettings(num_simulations=s.num_simulations, num_samples=adapter.num_children(s.num_samples),
                           discount=cfg.targets.discount, pb_c_init=s.pb_c_init, pb_c_base=s.pb_c_base,
                           root_dirichlet_alpha=s.dirichlet_alpha, root_exploration_fraction=s.exploration_fraction,
-                          normalization=s.normalization, unvisited_value=s.unvisited_value)
+                          normalization=s.normalization, unvisited_value=s.unvisited_value,
+                          root_selection=s.root_selection, max_considered=s.max_considered)

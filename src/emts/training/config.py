@@ -60,6 +60,11 @@ class SearchConfig:
     exploration_fraction: float = param(0.25, "root noise weight in self-play (0 = off; evaluation never adds noise)", low=0.0, high=1.0)
     normalization: str = param("tree", "Q normalisation in pUCT", choices=("tree", "node", "none"))
     unvisited_value: str = param("zero", "normalised Q of unvisited children", choices=("zero", "parent"))
+    root_selection: str = param("puct", "root: puct (MuZero) or gumbel (Gumbel MuZero: sequential halving over the "
+                                "max_considered best children by Gumbel + logits; the search picks the action, "
+                                "self-play's Gumbel noise replaces temperature and Dirichlet noise)",
+                                choices=("puct", "gumbel"))
+    max_considered: int = param(16, "m: root children a Gumbel root considers (mctx: 16)", low=1, high=4096)
 
 
 @dataclass(frozen=True)
