@@ -107,3 +107,33 @@ def test_a_trained_agent_plans_with_a_gumbel_root(tmp_path):
     assert ex["visits"][ex["chosen"]] == 1
     agent.reset(3)
     np.testing.assert_array_equal(agent.act(obs, info), first)
+
+
+def test_self_play_records_the_improved_policy_for_the_target():
+    """A Gumbel config stores the improved policy with each decision (the replay spec says so);
+    a pUCT config stores none."""
+    from emts.config import from_dict
+    from emts.training import build
+    from emts.training.actor import Actor, search_settings
+    from emts.training.config import TrainConfig
+    from emts.training.presets import merge, preset_for
+    from emts.training.selfplay import _record
+    from emts.training.toy import make_toy_env
+    from emts.networks.muzero import MuZeroNet
+    from emts.observation import batched
+
+    for root_selection in ("puct", "gumbel"):
+        cfg = from_dict(TrainConfig, merge(preset_for("emts", "toy"), {
+            "algo": "emts", "scenario": "toy", "search": {"root_selection": root_selection, "num_simulations": 4}}))
+        parts = build.build_parts(cfg)
+        actor = Actor(MuZeroNet(parts.network_config), parts.adapter, search_settings(cfg, parts.adapter))
+        spec = build.replay_spec(cfg, parts, actor.k)
+        assert spec.improved_policy == (root_selection == "gumbel")
+        obs, info = make_toy_env(cfg.toy).reset(seed=1)
+        o = batched(obs[None], np.array([info["speed_mps"]]))
+        plan = actor.plan(o)
+        rec = _record(plan, 0, o, spec)
+        if root_selection == "gumbel":
+            np.testing.assert_allclose(rec["improved_policy"].sum(), 1.0, rtol=1e-6)
+        else:
+            assert "improved_policy" not in rec and plan.improved_policy is None

@@ -109,6 +109,25 @@ def test_posterior_target_hand_computed_through_the_unroll_path():
     np.testing.assert_allclose(b.policy[0, 0], [0.75, 0.25, 0.0])
 
 
+def test_a_gumbel_roots_improved_policy_replaces_the_visit_shares():
+    """With search.root_selection gumbel the replay stores softmax(log P + sigma(Q)) and the
+    policy target uses it where the visit shares would be: alone (MuZero's target) or times
+    p_ME^(1/lambda) (the posterior); the stored visits no longer matter."""
+    spec = ReplaySpec(obs_shape=(1, 2, 2), action_width=1, num_children=K, num_experts=2, latent_dim=1,
+                      improved_policy=True)
+    assert ReplaySpec.from_json(spec.to_json()) == spec
+    assert ReplaySpec.from_json({k: v for k, v in spec.to_json().items() if k != "improved_policy"}) == _spec()
+    t = _traj([1.0, 1.0], [0.0, 0.0], visits=[3, 1, 0], log_p_me=np.log([0.2, 0.5, 0.3]), spec=spec)
+    t.data["improved_policy"][:] = [0.1, 0.6, 0.3]
+    buf = ReplayBuffer(spec, 16)
+    buf.add(t)
+    b = make_unroll_batch(buf, np.array([0]), 1, 0.9, 2, policy_kind="visits")
+    np.testing.assert_allclose(b.policy[0, 0], [0.1, 0.6, 0.3], rtol=1e-6)
+    raw = np.array([0.04 * 0.1, 0.25 * 0.6, 0.09 * 0.3])  # lambda 0.5: p_ME^2 * improved
+    b = make_unroll_batch(buf, np.array([0]), 1, 0.9, 2, policy_kind="posterior", lam=0.5, visit_weight="exp")
+    np.testing.assert_allclose(b.policy[0, 0], raw / raw.sum(), rtol=1e-5)
+
+
 def test_policy_targets_respect_invalid_children_and_no_experts():
     visits = np.array([[2, 2, 0]])
     valid = np.array([[True, False, True]])

@@ -51,6 +51,7 @@ class Plan(NamedTuple):
     log_p_me: np.ndarray | None  # [B, K] float32 (EMTS)
     expert_latents: np.ndarray | None  # [B, N, d] float32 (EMTS)
     root_q: np.ndarray | None = None  # [B, K] float64: Q of each root child (0 where unvisited; emts.load_agent explain())
+    improved_policy: np.ndarray | None = None  # [B, K] float64: the Gumbel root's softmax(log P + sigma(Q)) (policy target)
 
 
 class Actor:
@@ -109,7 +110,8 @@ class Actor:
         return Plan(env_actions=env_actions, action=chosen.astype(np.float32), child_index=idx,
                     root_value=res.root_value.astype(np.float32), network_value=out.value.numpy().astype(np.float32),
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
-                    log_p_me=kids.log_p_me, expert_latents=kids.expert_latents, root_q=res.root_q)
+                    log_p_me=kids.log_p_me, expert_latents=kids.expert_latents, root_q=res.root_q,
+                    improved_policy=res.improved_policy)
 
     def value_of(self, obs: Observation) -> np.ndarray:
         """The network's value [B] of B observations (bootstrap of cut episodes)."""

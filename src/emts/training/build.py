@@ -83,7 +83,8 @@ def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
     n_exp = int(parts.experts.num_experts) if parts.experts is not None else 0
     d = int(parts.experts.latent_dim) if parts.experts is not None else 0
     net = parts.network_config
-    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, stored_inputs(net))
+    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, stored_inputs(net),
+                      improved_policy=cfg.search.root_selection == "gumbel")
 
 
 def root_params(cfg: TrainConfig, env_steps: int) -> RootParams:

@@ -42,6 +42,7 @@ class ReplaySpec:
     num_experts: int = 0  # N (0 = no expert fields)
     latent_dim: int = 0  # d
     inputs: tuple[str, ...] = ()  # optional observation inputs stored (emts.observation.INPUTS: those the network reads)
+    improved_policy: bool = False  # store the Gumbel root's improved policy [K] (search.root_selection gumbel)
 
     @property
     def fields(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -56,6 +57,8 @@ class ReplaySpec:
             "valid": ((k,), np.dtype(np.bool_)),
             "steps": ((), np.dtype(np.int16)),
         }
+        if self.improved_policy:
+            f["improved_policy"] = ((k,), np.dtype(np.float32))
         if self.num_experts:
             f["log_p_me"] = ((k,), np.dtype(np.float32))
             f["expert_latents"] = ((self.num_experts, self.latent_dim), np.dtype(np.float32))
@@ -63,14 +66,15 @@ class ReplaySpec:
 
     def to_json(self) -> dict:
         return {"obs_shape": list(self.obs_shape), "action_width": self.action_width, "num_children": self.num_children,
-                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "inputs": list(self.inputs)}
+                "num_experts": self.num_experts, "latent_dim": self.latent_dim, "inputs": list(self.inputs),
+                "improved_policy": self.improved_policy}
 
     @classmethod
     def from_json(cls, d: dict) -> "ReplaySpec":
         # replays written before ``inputs`` name each stored input with a flag
         inputs = d["inputs"] if "inputs" in d else [n for n in observation.INPUTS if d.get(n, False)]
         return cls(tuple(d["obs_shape"]), int(d["action_width"]), int(d["num_children"]), int(d["num_experts"]),
-                   int(d["latent_dim"]), tuple(inputs))
+                   int(d["latent_dim"]), tuple(inputs), bool(d.get("improved_policy", False)))
 
 
 class Trajectory(NamedTuple):

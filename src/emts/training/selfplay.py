@@ -115,6 +115,8 @@ class RoundStats(NamedTuple):
 def _record(plan: Plan, i: int, obs: Observation, spec: ReplaySpec) -> dict:
     rec = {**observation.to_replay(obs, spec.inputs), "action": plan.action[i], "root_value": plan.root_value[i],
            "children": plan.children[i], "visits": plan.visits[i], "valid": plan.valid[i]}
+    if spec.improved_policy:
+        rec["improved_policy"] = plan.improved_policy[i]
     if spec.num_experts:
         rec["log_p_me"] = plan.log_p_me[i]
         rec["expert_latents"] = plan.expert_latents[i]

@@ -131,7 +131,10 @@ def make_unroll_batch(buf: ReplayBuffer, pos: np.ndarray, unroll: int, discount:
     rewards = np.where(step_inside, d["reward"][step], 0.0).astype(np.float32)
     reward_mask = np.where(step_inside, 1.0, terminal[:, None].astype(np.float64)).astype(np.float32)
     lp = d["log_p_me"][clipped] if "log_p_me" in d else None
-    policy = policy_targets(d["visits"][clipped], d["valid"][clipped], lp, policy_kind, lam, visit_weight)
+    if "improved_policy" in d:  # a Gumbel root: its improved policy takes the place of the visit shares
+        policy = policy_targets(d["improved_policy"][clipped], d["valid"][clipped], lp, policy_kind, lam, "linear")
+    else:
+        policy = policy_targets(d["visits"][clipped], d["valid"][clipped], lp, policy_kind, lam, visit_weight)
     return UnrollBatch(
         obs=from_replay(d, pos),
         actions=d["action"][step],
