@@ -318,6 +318,15 @@ def test_bench_plan_json():
     assert out["root_simulations_per_second"] == pytest.approx(20 / (out["median_ms"] / 1e3), rel=1e-6)
 
 
+@pytest.mark.parametrize("args, needle", [(["--settings", "2by1"], "WORKERSxGROUPS"), (["--settings", "0x1"], "WORKERSxGROUPS"),
+                                          (["--scenario", "toy"], "choose highway"), (["--episodes", "0"], "at least 1")])
+def test_bench_eval_bad_input_is_one_line(args, needle, capsys):
+    from emts.cli import main
+
+    assert main(["bench", "eval", *args]) != 0
+    assert needle in one_line_error(capsys.readouterr().err)
+
+
 def test_worker_death_cuts_the_episode_and_collection_goes_on(tmp_path):
     from functools import partial
 
@@ -381,10 +390,11 @@ def test_sigterm_writes_a_checkpoint_before_stopping(tmp_path):
     assert _latest_state(run)["counters"]["env_steps"] > 0  # beyond the step-0 checkpoint
 
 
-@pytest.mark.parametrize("n_envs, n_seeds", [(3, 4), (4, 6), (2, 2), (4, 3)])
-def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs, n_seeds):
+@pytest.mark.parametrize("n_envs, n_seeds, groups", [(3, 4, 1), (4, 6, 1), (2, 2, 1), (4, 3, 1), (4, 6, 2), (3, 7, 2),
+                                                     (2, 5, 3)])
+def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs, n_seeds, groups):
     """Envs whose episodes end on the same decision, with fewer seeds left than finished envs
-    (the case that once crashed `make run`'s final evaluation)."""
+    (the case that once crashed `make run`'s final evaluation), with and without pipelined groups."""
     from types import SimpleNamespace
 
     from emts.envs.toy import CountingEnv
@@ -398,9 +408,42 @@ def test_greedy_evaluation_runs_every_seed_once_when_envs_finish_together(n_envs
 
     pool = LocalEnvPool([lambda: CountingEnv(length=3) for _ in range(n_envs)])
     seeds = list(range(100, 100 + n_seeds))
-    summary = evaluate_greedy(pool, ConstantActor(), seeds, ActParams())
-    assert summary["episodes"] == n_seeds
+    episodes = []
+    summary = evaluate_greedy(pool, ConstantActor(), seeds, ActParams(), episodes, groups=groups)
+    assert summary["episodes"] == n_seeds and sorted(e["seed"] for e in episodes) == seeds
     assert summary["success_rate"] == 1.0 and summary["mean_episode_steps"] == 3.0
+
+
+def test_pipelined_evaluation_plans_one_group_while_the_other_steps():
+    """groups=2: the search plans for group 1 before group 0's step is received (the overlap),
+    and every plan covers one group's envs only."""
+    from types import SimpleNamespace
+
+    from emts.envs.toy import CountingEnv
+    from emts.training.actor import ActParams
+    from emts.training.evaluator import evaluate_greedy
+    from emts.training.selfplay import LocalEnvPool
+
+    events = []
+
+    class RecordingPool(LocalEnvPool):
+        def send_step(self, indices, actions, next_seeds):
+            events.append(("send", tuple(indices)))
+            super().send_step(indices, actions, next_seeds)
+
+        def recv_step(self, indices):
+            events.append(("recv", tuple(indices)))
+            return super().recv_step(indices)
+
+    class RecordingActor:
+        def plan(self, obs, params):
+            events.append(("plan", len(obs.image)))
+            return SimpleNamespace(env_actions=np.zeros((len(obs.image), 2)))
+
+    pool = RecordingPool([lambda: CountingEnv(length=2) for _ in range(4)])
+    evaluate_greedy(pool, RecordingActor(), list(range(4)), ActParams(), groups=2)
+    assert events[:5] == [("plan", 2), ("send", (0, 2)), ("plan", 2), ("send", (1, 3)), ("recv", (0, 2))]
+    assert {e[1] for e in events if e[0] == "send"} == {(0, 2), (1, 3)}
 
 
 @pytest.mark.parametrize("algo", ["muzero", pytest.param("smz-discrete", marks=pytest.mark.slow), "smz-continuous",

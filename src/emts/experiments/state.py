@@ -21,7 +21,7 @@ from emts.experiments.grid import Cell
 EVAL_CSV = "eval.csv"
 # TrainConfig keys that change how a run executes or logs, not what it learns
 EXECUTION_KEYS = ("env_steps", "threads", "conv_bf16", "log.", "checkpoint.", "selfplay.workers", "selfplay.groups",
-                  "selfplay.worker_timeout_s", "eval.workers")
+                  "selfplay.worker_timeout_s", "eval.workers", "eval.groups")
 
 
 @dataclass(frozen=True)

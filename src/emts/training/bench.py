@@ -1,10 +1,13 @@
-"""``emts bench plan`` and ``emts bench selfplay``.
+"""``emts bench plan``, ``emts bench selfplay``, ``emts bench eval`` and ``emts bench train``.
 
 * plan: one planning decision with the real network (random weights, or ``--checkpoint``):
   initial inference, experts and root composition, ``S`` simulations of K children, action
   choice and skill decoding, at batch ``B``. Median milliseconds per decision over
   ``--repeats`` decisions after a warm-up (the best of ``--rounds`` such medians, so other
   processes on a shared machine inflate it less), and root-simulations per second (``B * S / t``).
+* eval: env steps per second of the trainer's greedy evaluation (``evaluate_greedy``) of one
+  network, each ``(workers, groups)`` setting in turn over the same seeds, repeated ``--rounds``
+  times so that machine drift hits every setting alike; the ratios to the first setting.
 * selfplay: env steps per second of self-play collection (search + env workers + replay
   writes, no learning) next to bare MetaDrive (``TopDownMetaDrive`` stepped in a loop with a
   constant action) in the same number of worker processes, and their ratio. Engine start-up
@@ -189,6 +192,54 @@ def bench_selfplay(cfg, steps: int, rounds: int = 3) -> dict:
             "steps_per_segment": steps, "rounds": rounds,
             "selfplay_env_steps_per_s": float(np.median(sp_rates)), "bare_metadrive_steps_per_s": float(np.median(bare_rates)),
             "ratio": float(np.median(ratios)), "ratios": [round(r, 3) for r in ratios],
+            "load_average_1min": [load0, _load()], "cpus": os.cpu_count()}
+
+
+def bench_eval(cfg, settings: list[tuple[int, int]], episodes: int, rounds: int = 2,
+               checkpoint: str | None = None) -> dict:
+    """Greedy evaluation throughput of one network at each ``(workers, groups)`` in ``settings``."""
+    from emts.training import build
+    from emts.training.actor import ActParams, Actor, search_settings
+    from emts.training.evaluator import evaluate_greedy
+    from emts.utils.torchsetup import setup_torch
+
+    setup_torch(cfg.threads)
+    parts = build.build_parts(cfg)
+    net = build.new_network(cfg, parts, cfg.seed)
+    if checkpoint:
+        from emts.training.agent import load_trained_agent
+
+        net = load_trained_agent(checkpoint).actor.net
+    seeds = build.eval_seeds(cfg)[:episodes]
+    params = ActParams(root=build.root_params(cfg, 0))
+    load0 = _load()
+    pools = {w: build.make_pool(cfg, w) for w in sorted({w for w, _ in settings})}
+    rates: dict[tuple[int, int], list[float]] = {s: [] for s in settings}
+    summaries = {}
+    try:
+        from emts import observation
+
+        warm = Actor(net.eval(), parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
+        for pool in pools.values():  # untimed: every worker's engine start-up, numba, the first decisions
+            obs, infos = pool.reset([seeds[0]] * pool.num_envs, list(range(pool.num_envs)))
+            warm.plan(observation.stack([observation.from_env(o, i) for o, i in zip(obs, infos)]), params)
+        for _ in range(rounds):
+            for w, g in settings:
+                actor = Actor(net.eval(), parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
+                eps: list = []
+                t0 = time.perf_counter()
+                summaries[(w, g)] = evaluate_greedy(pools[w], actor, seeds, params, eps, groups=g)
+                rates[(w, g)].append(sum(int(e["steps"]) for e in eps) / (time.perf_counter() - t0))
+    finally:
+        for pool in pools.values():
+            pool.close()
+    base = float(np.median(rates[settings[0]]))
+    rows = [{"workers": w, "groups": g, "env_steps_per_s": float(np.median(rates[(w, g)])),
+             "rates": [round(r, 2) for r in rates[(w, g)]], "ratio": float(np.median(rates[(w, g)])) / base,
+             "completion_rate": summaries[(w, g)]["completion_rate"]} for w, g in settings]
+    return {"bench": "eval", "algo": cfg.algo, "scenario": cfg.scenario, "protocol": cfg.env.protocol,
+            "episodes": len(seeds), "rounds": rounds, "simulations": cfg.search.num_simulations,
+            "samples": cfg.search.num_samples, "checkpoint": checkpoint, "settings": rows,
             "load_average_1min": [load0, _load()], "cpus": os.cpu_count()}
 
 

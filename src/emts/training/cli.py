@@ -145,6 +145,26 @@ def cmd_bench_selfplay(args) -> int:
     return 0
 
 
+def cmd_bench_eval(args) -> int:
+    from emts.cli import print_result
+    from emts.training.bench import bench_eval
+    from emts.training.scenarios import scenario_of
+
+    settings = []
+    for item in args.settings:
+        w, sep, g = item.partition("x")
+        if not (sep and w.isdigit() and g.isdigit() and int(w) >= 1 and int(g) >= 1):
+            raise UserError(f"--settings {item!r}: expected WORKERSxGROUPS, e.g. 2x1 4x2")
+        settings.append((int(w), int(g)))
+    if args.episodes < 1 or args.rounds < 1:
+        raise UserError("--episodes and --rounds must be at least 1")
+    cfg = load_train_config(args)
+    if scenario_of(cfg).in_process:
+        raise UserError("bench eval times MetaDrive worker processes; choose highway, roundabout or intersection")
+    print_result(bench_eval(cfg, settings, args.episodes, args.rounds, args.checkpoint), args.json)
+    return 0
+
+
 def cmd_bench_train(args) -> int:
     from emts.cli import print_result
     from emts.training.bench import bench_train
@@ -182,6 +202,20 @@ def register_bench(bench) -> None:
     p.add_argument("--samples", type=int, default=20)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_selfplay, config_file=None)
+
+    p = bench.add_parser("eval", help="greedy evaluation env steps/s of one network at several "
+                                      "(workers, groups) settings, side by side")
+    p.add_argument("--config", dest="config_file", default=None, metavar="YAML", help="YAML config (see configs/)")
+    p.add_argument("--algo", choices=ALGOS, default=None)
+    p.add_argument("--scenario", default=None)
+    p.add_argument("--settings", nargs="+", default=["2x1", "4x2"], metavar="WxG",
+                   help="evaluation settings WORKERSxGROUPS; ratios are to the first (default: 2x1 4x2)")
+    p.add_argument("--episodes", type=int, default=4, help="episodes per timed evaluation (the first eval seeds)")
+    p.add_argument("--rounds", type=int, default=2, help="rounds over all settings; medians are reported")
+    p.add_argument("--checkpoint", default=None, help="use a trained run's network (default: random weights)")
+    p.add_argument("--json", action="store_true")
+    p.__class__ = _LazyFlagsParser  # --section.key flags, e.g. --env.protocol paper
+    p.set_defaults(func=cmd_bench_eval)
 
     p = bench.add_parser("train", help="the whole training loop: env steps/s, learner updates, CPU seconds and "
                                        "parallel efficiency after the replay warm-up")

@@ -187,6 +187,8 @@ class EvalConfig:
     every_env_steps: int = param(20_000, "evaluate every this many env steps (and at the start and the end)", low=1)
     episodes: int = param(10, "greedy episodes on held-out seeds per evaluation (the same seeds each time)", low=1)
     workers: int = param(2, "environment worker processes for evaluation", low=1, high=64)
+    groups: int = param(1, "env groups pipelined in evaluation: the search of one group overlaps the env steps of "
+                        "the others (1 = plan all, then step all)", low=1, high=8)
     at_start: bool = param(True, "evaluate the untrained agent too (the curve's first point)")
 
 

@@ -11,13 +11,22 @@ from emts.episode import EpisodeResult, EpisodeTally
 from emts.training.actor import ActParams, Actor
 
 
-def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams, episodes: list | None = None) -> dict:
+def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams, episodes: list | None = None,
+                    groups: int = 1) -> dict:
     """Run one episode per seed (greedy: temperature 0, no noise); the pool's envs take seeds in turn.
-    ``episodes``, if given, receives one dict per episode (in the order they finished)."""
+    ``episodes``, if given, receives one dict per episode (in the order they finished).
+
+    ``groups`` > 1 splits the envs into that many groups stepped in turn: while one group's
+    envs simulate, the search plans for the next group (as self-play does), so planning and
+    simulation overlap instead of waiting for each other. Each episode is the same greedy
+    policy either way; the roots searched together (and so the draws of the shared RNG) differ."""
     params = params._replace(temperature=0.0, noise=False)
     n_envs = min(pool.num_envs, len(seeds))
+    groups = max(1, min(int(groups), n_envs))
+    members = [list(range(g, n_envs, groups)) for g in range(groups)]  # env indices of each group
     queue = list(seeds)[::-1]
     active: dict[int, dict] = {}
+    stepping: dict[int, list[int]] = {}  # group -> its envs whose step is in flight
     results = []
 
     def start(indices: list[int]) -> None:
@@ -26,12 +35,17 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
         for j, i in enumerate(indices):
             active[i] = {"obs": observation.from_env(obs[j], infos[j]), "tally": EpisodeTally.start(s[j], infos[j])}
 
-    start(list(range(n_envs)))
-    while active:
-        idx = sorted(active)
+    def plan_and_send(g: int) -> None:
+        idx = [i for i in members[g] if i in active]
+        if not idx:
+            return
         plan = actor.plan(observation.stack([active[i]["obs"] for i in idx]), params)
         # no auto-reset: finished envs take the next queued seed below
         pool.send_step(idx, plan.env_actions, [None] * len(idx))
+        stepping[g] = idx
+
+    def receive(g: int) -> None:
+        idx = stepping.pop(g)
         obs, rew, term, trunc, infos = pool.recv_step(idx)
         restart = []
         for j, i in enumerate(idx):
@@ -46,6 +60,15 @@ def evaluate_greedy(pool, actor: Actor, seeds: Sequence[int], params: ActParams,
                     restart.append(i)
         if restart:
             start(restart)
+
+    start(list(range(n_envs)))
+    for g in range(groups):
+        plan_and_send(g)
+    while stepping:
+        for g in range(groups):
+            if g in stepping:
+                receive(g)
+                plan_and_send(g)
     if episodes is not None:
         episodes.extend(results)
     return summarize(results)

@@ -236,7 +236,7 @@ class Trainer:
             self.eval_pool = build.make_pool(self.cfg, min(self.cfg.eval.workers, self.cfg.eval.episodes))
         episodes: list[dict] = []
         summary = evaluate_greedy(self.eval_pool, self.eval_actor, build.eval_seeds(self.cfg), self.act_params(noise=False),
-                                  episodes)
+                                  episodes, groups=self.cfg.eval.groups)
         c = self.counters
         row = {"env_steps": c.env_steps, "decisions": c.decisions, "learner_steps": c.learner_steps,
                "wall_s": self._wall(), **summary, **self.schedule_values()}
