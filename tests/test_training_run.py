@@ -520,3 +520,31 @@ def test_consistency_loss_trains_end_to_end_and_is_logged(tmp_path):
     assert values[-1] < values[0] - 0.01, values  # seen: -0.91 -> -0.98
     with pytest.raises(UserError, match="consistency_weight is not available with efficient-imitate"):
         train(toy_config("efficient-imitate", env_steps=100, learner={"consistency_weight": 1.0}), tmp_path / "ei")
+
+
+def test_the_simulations_ramp_reaches_the_search_at_every_step(tmp_path):
+    """search.simulations_start ramps linearly to num_simulations; a checkpoint's agent plans
+    with the ramp's value at its env step (as the trainer's acting parameters do)."""
+    from emts.api import load_agent
+    from emts.config import from_dict, to_dict
+    from emts.networks.muzero import MuZeroNet
+    from emts.training import build
+    from emts.training.config import SearchConfig, TrainConfig
+    from emts.training.presets import merge, preset_for
+    from emts.training.toy import make_toy_env
+
+    ramp = SearchConfig(num_simulations=100, simulations_start=1, simulations_ramp_steps=1000)
+    assert [ramp.simulations_at(t) for t in (0, 250, 1000, 10**6)] == [1, 26, 100, 100]
+    assert SearchConfig(num_simulations=100).simulations_at(0) == 100  # no ramp: the full search from the start
+    search = {"num_simulations": 9, "simulations_start": 1, "simulations_ramp_steps": 800}
+    cfg = from_dict(TrainConfig, merge(preset_for("emts", "toy"), {"algo": "emts", "scenario": "toy", "search": search}))
+    net = MuZeroNet(build.build_parts(cfg).network_config)
+    obs, info = make_toy_env(cfg.toy).reset(seed=2)
+    for steps, sims in ((0, 1), (400, 5), (800, 9)):
+        ckpt = tmp_path / f"ckpt{steps}"
+        ckpt.mkdir()
+        net.save(ckpt / "model.safetensors")
+        (ckpt / "state.json").write_text(json.dumps({"config": to_dict(cfg), "counters": {"env_steps": steps}}))
+        agent = load_agent(ckpt)
+        agent.act(obs, info)
+        assert agent.explain()["visits"].sum() == sims

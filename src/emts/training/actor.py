@@ -35,6 +35,7 @@ class ActParams(NamedTuple):
     temperature: float = 0.0  # 0 = most visited child
     noise: bool = False  # root Dirichlet noise (self-play only)
     random_child: float = 0.0  # probability of executing a uniformly drawn valid root child (self-play only)
+    simulations: int = 0  # simulations of this call (the search.simulations_start ramp); 0 = the settings' own
 
 
 class Plan(NamedTuple):
@@ -86,6 +87,10 @@ class Actor:
             speeds, params, progress = params, (legacy[0] if legacy else ActParams()), (legacy[1] if len(legacy) > 1 else None)
             obs = batched(obs, speeds, progress)
         settings = self.settings
+        if params.simulations and params.simulations != settings.num_simulations:
+            import dataclasses
+
+            settings = dataclasses.replace(settings, num_simulations=int(params.simulations))
         if not params.noise and (settings.root_exploration_fraction > 0.0 or settings.gumbel_scale > 0.0):
             import dataclasses
 

@@ -65,6 +65,18 @@ class SearchConfig:
                                 "self-play's Gumbel noise replaces temperature and Dirichlet noise)",
                                 choices=("puct", "gumbel"))
     max_considered: int = param(16, "m: root children a Gumbel root considers (mctx: 16)", low=1, high=4096)
+    simulations_start: int = param(0, "simulations per decision at env step 0, rising linearly to num_simulations "
+                                   "over simulations_ramp_steps (self-play and evaluation; 0 = num_simulations "
+                                   "throughout): a young model's look-ahead is trusted less", low=0, high=10000)
+    simulations_ramp_steps: int = param(0, "env steps over which the simulations rise from simulations_start to "
+                                        "num_simulations", low=0)
+
+    def simulations_at(self, env_steps: int) -> int:
+        """Simulations per decision at ``env_steps`` (the ramp of ``simulations_start``)."""
+        if self.simulations_start <= 0 or self.simulations_ramp_steps <= 0:
+            return int(self.num_simulations)
+        frac = min(max(int(env_steps), 0) / self.simulations_ramp_steps, 1.0)
+        return max(1, int(round(self.simulations_start + (self.num_simulations - self.simulations_start) * frac)))
 
 
 @dataclass(frozen=True)
