@@ -174,6 +174,10 @@ BAD = {
     "unknown training key of an algorithm": ("algorithms: {emts: {settings: {learner: {lr2: 1}}}}", "learner.lr2"),
     "out-of-range training value": ("held_equal: {eval: {episodes: 0}}", "eval.episodes"),
     "grid-owned key": ("held_equal: {learner: {replay_ratio: 3}}", "'learner.replay_ratio' is set by the grid"),
+    "unknown demonstrating expert": ("algorithms: {efficient-imitate: {demonstrations: {expert: pilot, episodes: 4}}}",
+                                     "unknown expert 'pilot'"),
+    "demonstrations without episodes": ("algorithms: {efficient-imitate: {demonstrations: {expert: expert-normal}}}",
+                                        "{expert: NAME, episodes: N}"),
     "held-equal key set again": ("held_equal: {search: {num_simulations: 50}}\n"
                                  "algorithms: {emts: {settings: {search: {num_simulations: 10}}}}",
                                  "sets 'search.num_simulations', which is held equal"),
@@ -191,6 +195,52 @@ def test_bad_grid_files_get_a_one_line_error_naming_the_culprit(tmp_path, capsys
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert expected in err, err
+
+
+def test_the_runner_records_missing_demonstrations_once_per_protocol(tmp_path, monkeypatch):
+    """An EfficientImitate cell with `demonstrations: {expert, episodes}` gets them recorded by
+    `emts experts collect` (here a stand-in that writes the manifest) when no complete dataset of
+    its scenario and protocol is under runs/experts/data; a strict-protocol dataset does not count
+    for a paper cell, and a second cell finds the first one's dataset."""
+    import json
+
+    from emts.experiments.grid import load_grid
+    from emts.experiments.runner import Runner
+    from emts.experiments.state import Layout
+
+    monkeypatch.chdir(tmp_path)
+    strict = tmp_path / "runs" / "experts" / "data" / "expert-normal" / "highway"
+    strict.mkdir(parents=True)
+    (strict / "dataset.json").write_text(json.dumps({"complete": True, "env_config": {"protocol": "strict"}}))
+    grid = load_grid(write_grid(tmp_path, """\
+        env_steps: 1000
+        scenarios: [highway, roundabout]
+        held_equal: {env: {protocol: paper}}
+        algorithms:
+          efficient-imitate: {demonstrations: {expert: expert-cruise, episodes: 3}}
+          emts: {}
+        """), check_configs=False)
+    commands = []
+
+    def collect(self, cmd, run_dir):
+        commands.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.mkdir(parents=True)
+        (out / "dataset.json").write_text(json.dumps({"complete": True, "env_config": {"protocol": "paper"}}))
+        return 0, "finished"
+
+    monkeypatch.setattr(Runner, "_supervise", collect)
+    runner = Runner(grid, Layout(tmp_path / "results", tmp_path / "runs"), None, log=lambda msg: None)
+    cells = {c.id: c for c in grid.cells()}
+    assert runner.ensure_demonstrations(cells["highway/emts/seed0"], "")  # no demonstrations asked for
+    assert runner.ensure_demonstrations(cells["highway/efficient-imitate/seed0"], "")
+    assert runner.ensure_demonstrations(cells["highway/efficient-imitate/seed0"], "")  # already there: no second run
+    assert len(commands) == 1
+    cmd = commands[0]
+    assert cmd[cmd.index("collect") + 1:cmd.index("--workers")] == [
+        "--expert", "expert-cruise", "--scenario", "highway", "--env.protocol", "paper", "--episodes", "3"]
+    assert Path(cmd[-1]) == Path("runs/experts/data/expert-cruise-paper/highway")
+    assert runner.ensure_demonstrations(cells["roundabout/efficient-imitate/seed0"], "") and len(commands) == 2
 
 
 def test_cells_pattern_and_held_equal_learner_compute(tmp_path, capsys):

@@ -62,4 +62,6 @@ algorithms:
   muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
   smz-discrete: {hours_per_cell: 5.0}        # K of the 49 actions sampled
   smz-continuous: {hours_per_cell: 5.0}      # K continuous actions sampled
-  efficient-imitate: {hours_per_cell: 5.0}   # needs demonstrations: emts experts collect (docs/experiments.md)
+  efficient-imitate:                         # recorded by the runner before its first cell if none exist
+    hours_per_cell: 5.0
+    demonstrations: {expert: expert-normal, episodes: 24}

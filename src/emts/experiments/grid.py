@@ -45,7 +45,7 @@ from emts.training.names import ALGOS, TRAIN_SCENARIOS
 
 GRID_KEYS = ("name", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
              "held_equal", "algorithms", "final_evaluations")
-ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "settings")
+ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "demonstrations", "settings")
 # TrainConfig keys the grid itself sets for every cell
 GRID_OWNED = {"algo": "the cell", "scenario": "the cell", "seed": "the cell (seeds)", "env_steps": "env_steps",
               "learner.replay_ratio": "updates_per_env_step", "learner.min_replay_decisions": "learning_starts_env_steps"}
@@ -77,6 +77,7 @@ class AlgorithmEntry:
     env_steps_per_decision: int  # 10 for EMTS's 1 s skills, 1 for the per-step baselines
     settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     hours_per_cell: float | None = None  # measured sizing: a cell is not started with less time left
+    demonstrations: tuple[str, int] | None = None  # (expert, episodes) the runner records before training, if none exist
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,7 @@ class Cell:
     env_steps: int
     settings: Mapping[str, Any]  # the TrainConfig overrides of this cell (above the presets)
     hours: float | None = None  # expected wall time of the whole cell (the grid's hours_per_cell)
+    demonstrations: tuple[str, int] | None = None  # (expert, episodes) recorded before training if none exist
 
     @property
     def id(self) -> str:
@@ -132,7 +134,8 @@ class Grid:
         data["learner"]["replay_ratio"] = float(self.updates_per_env_step * batch * spd)
         data["learner"]["min_replay_decisions"] = max(1, math.ceil(self.learning_starts_env_steps / spd))
         data.update(algo=entry.algo, scenario=scenario, seed=int(seed), env_steps=int(self.env_steps))
-        return Cell(self.name, entry.algo, scenario, int(seed), int(self.env_steps), _frozen(data), entry.hours_per_cell)
+        return Cell(self.name, entry.algo, scenario, int(seed), int(self.env_steps), _frozen(data), entry.hours_per_cell,
+                    entry.demonstrations)
 
     def select(self, pattern: str | None) -> list[Cell]:
         """Cells whose id (``scenario/algo/seedK``) matches one of the comma-separated shell patterns."""
@@ -145,6 +148,21 @@ class Grid:
                 raise UserError(f"--cells {p!r} matches no cell of grid {self.name} (cell ids look like "
                                 f"{cells[0].id}; e.g. 'highway/*' or '*/emts/*')")
         return [c for c in cells if any(fnmatch.fnmatchcase(c.id, p) for p in pats)]
+
+
+def _demonstrations(where: str, value: Any) -> tuple[str, int] | None:
+    """``{expert: NAME, episodes: N}`` -> (NAME, N); None if absent."""
+    if value is None:
+        return None
+    from emts.experts.drivers import BUILTIN_DRIVERS
+
+    if not isinstance(value, dict) or set(value) != {"expert", "episodes"}:
+        raise UserError(f"{where}: key 'demonstrations' must be {{expert: NAME, episodes: N}}, got {value!r}")
+    if value["expert"] not in BUILTIN_DRIVERS:
+        raise UserError(f"{where}: key 'demonstrations': unknown expert {value['expert']!r} (choose from: "
+                        f"{', '.join(BUILTIN_DRIVERS)})")
+    episodes = _number(f"{where}: key 'demonstrations.episodes'", value["episodes"], integer=True, low=1)
+    return str(value["expert"]), int(episodes)
 
 
 def _default_batch_size() -> int:
@@ -236,7 +254,8 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
         if hours is not None:
             hours = float(_number(f"{where}: key 'hours_per_cell'", hours, integer=False, low=0))
         entries.append(AlgorithmEntry(algo, _int_list(f"{where}: key 'seeds'", spec["seeds"]) if "seeds" in spec
-                                      else seeds, spd, _frozen(settings), hours))
+                                      else seeds, spd, _frozen(settings), hours,
+                                      _demonstrations(where, spec.get("demonstrations"))))
     finals = data.get("final_evaluations") or {}
     if not isinstance(finals, dict) or any(not isinstance(k, str) or not k.replace("_", "").replace("-", "").isalnum()
                                            or not isinstance(v, dict) for k, v in finals.items()):

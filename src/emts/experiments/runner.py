@@ -186,6 +186,9 @@ class Runner:
                      f"(the committed curve reached {st.committed_env_steps})")
         else:
             self.log(f"{tag} {cell.id}: training 0 -> {cell.env_steps} env steps")
+        if not self.ensure_demonstrations(cell, tag):
+            return CellOutcome(cell, "stopped" if self.time_left() <= 0 else "failed", start_steps,
+                               "its demonstrations are not recorded yet")
         started = time.time()
         cmd = train_command(cell, run_dir, resume)
         rc, why = self._supervise(cmd, run_dir)
@@ -207,6 +210,36 @@ class Runner:
             return CellOutcome(cell, "stopped", steps, why)
         self.log(f"{tag} {cell.id}: training failed (exit code {rc}); see the error above; its run is in {run_dir}")
         return CellOutcome(cell, "failed", steps, f"exit code {rc}")
+
+    def ensure_demonstrations(self, cell: Cell, tag: str) -> bool:
+        """A cell with ``demonstrations: {expert, episodes}`` (EfficientImitate) needs a complete
+        dataset of its scenario recorded under its protocol in runs/experts/data/: if none is
+        there (and the config names none), record it with ``emts experts collect`` (resumable)
+        into runs/experts/data/EXPERT-PROTOCOL/SCENARIO. False if it did not finish."""
+        from emts.experts.dataset import DEMO_ROOT, recorded_datasets
+        from emts.training.scenarios import scenario_of
+
+        if cell.demonstrations is None:
+            return True
+        cfg = train_config(cell)
+        if scenario_of(cfg).has_demonstrations or cfg.imitation.data:
+            return True
+        protocol = cfg.env.protocol
+        if recorded_datasets(cell.scenario, protocol):
+            return True
+        expert, episodes = cell.demonstrations
+        out = DEMO_ROOT / f"{expert}-{protocol}" / cell.scenario
+        self.log(f"{tag} {cell.id}: recording {episodes} {expert} demonstrations ({protocol} protocol) into {out}")
+        rc, why = self._supervise([sys.executable, "-m", "emts.cli", "experts", "collect", "--expert", expert,
+                                   "--scenario", cell.scenario, "--env.protocol", protocol, "--episodes",
+                                   str(episodes), "--workers", str(cfg.eval.workers), "--out", str(out)],
+                                  self.layout.run_dir(cell))
+        if why == "interrupted":
+            raise KeyboardInterrupt
+        if rc != 0 or not recorded_datasets(cell.scenario, protocol):
+            self.log(f"{tag} {cell.id}: recording its demonstrations did not finish ({why}); it resumes next time")
+            return False
+        return True
 
     def final_evaluations(self, cell: Cell, tag: str) -> None:
         """Evaluate a finished cell's last network on the grid's final-evaluation envs (``emts

@@ -57,6 +57,20 @@ from emts.errors import UserError
 FORMAT = "emts-expert-demos"
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
+DEMO_ROOT = Path("runs/experts/data")  # where training looks for `emts experts collect` datasets by default
+
+
+def recorded_datasets(scenario: str, protocol: str) -> list[Path]:
+    """The complete datasets of ``scenario`` under ``DEMO_ROOT/*/`` recorded under ``protocol``."""
+    out = []
+    for manifest in sorted(DEMO_ROOT.glob(f"*/{scenario}/{MANIFEST}")):
+        try:
+            meta = json.loads(manifest.read_text())
+        except (OSError, ValueError):
+            continue
+        if meta.get("complete") and (meta.get("env_config") or {}).get("protocol", "strict") == protocol:
+            out.append(manifest.parent)
+    return out
 EPISODE_DIR = "episodes"
 OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
                 "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")

@@ -131,10 +131,10 @@ def toy_demos(toy_cfg, episodes: int, seed_start: int = 3_000_000) -> Demos:
 
 def demo_roots(dirs: tuple[str, ...], scenario: str) -> list[Path]:
     """The dataset dirs to read (``dirs``, or all of ``runs/experts/data/*/<scenario>/``); UserError if none."""
-    from emts.experts.dataset import MANIFEST
+    from emts.experts.dataset import DEMO_ROOT, MANIFEST
     from emts.experts.minari_io import find_minari
 
-    roots = [Path(d) for d in dirs] or sorted(p.parent for p in Path("runs/experts/data").glob(f"*/{scenario}/{MANIFEST}"))
+    roots = [Path(d) for d in dirs] or sorted(p.parent for p in DEMO_ROOT.glob(f"*/{scenario}/{MANIFEST}"))
     hint = ("run `emts experts collect` first (datasets go to runs/experts/data/<expert>/<scenario>/) or pass "
             "--imitation.data '[DIR, ...]'")
     if not roots:
