@@ -446,13 +446,14 @@ def test_pipelined_evaluation_plans_one_group_while_the_other_steps():
     assert {e[1] for e in events if e[0] == "send"} == {(0, 2), (1, 3)}
 
 
-@pytest.mark.parametrize("algo", ["muzero", pytest.param("smz-discrete", marks=pytest.mark.slow), "smz-continuous",
-                                  "efficient-imitate"])
+@pytest.mark.parametrize("algo", ["muzero", pytest.param("smz-discrete", marks=pytest.mark.slow),
+                                  pytest.param("smz-continuous", marks=pytest.mark.slow), "efficient-imitate"])
 def test_baseline_metadrive_highway_smoke_run(tmp_path, algo):
     """Each baseline trains through the real `emts train` on MetaDrive's highway (tiny budget; the
     imitation baseline on a one-episode demonstration set recorded here), and the run evaluates.
-    smz-discrete acts on muzero's 49 actions (only its search differs, tested on the toy task), so
-    its MetaDrive run is in the slow set."""
+    smz-discrete acts on muzero's 49 actions and smz-continuous on the 2-d controls that
+    efficient-imitate drives MetaDrive with (only their searches differ, trained on the toy task),
+    so their MetaDrive runs are in the slow set."""
     run = tmp_path / algo
     extra = []
     if algo == "efficient-imitate":
