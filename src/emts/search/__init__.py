@@ -17,11 +17,13 @@ Public API (shapes: B roots, K children per node, A action width, E embedding sh
     SearchSettings(num_simulations=100, num_samples=20, discount=0.997, pb_c_init=1.25,
                    pb_c_base=19652, root_dirichlet_alpha=0.3, root_exploration_fraction=0.25,
                    normalization="tree"|"node"|"none", value_bounds=None,
-                   unvisited_value="zero"|"parent", max_depth=None)
+                   unvisited_value="zero"|"parent", max_depth=None,
+                   root_selection="puct"|"gumbel", max_considered=16, gumbel_scale=1.0)
     search(root, recurrent_fn, settings, rng, params=None)
         -> SearchOutput(visit_counts [B,K], root_q [B,K], root_value [B],
-                        children_actions [B,K,A], root_prior [B,K], root_valid [B,K], tree)
-    select_action(output, temperature=0.0, rng=None) -> [B] child index
+                        children_actions [B,K,A], root_prior [B,K], root_valid [B,K], tree,
+                        chosen [B] | None, improved_policy [B,K] | None)   (the last two: Gumbel root)
+    select_action(output, temperature=0.0, rng=None) -> [B] child index (a Gumbel root's own choice)
     puct_scores(prior [K], visits [K], q_norm [K], valid [K], c1, c2) -> [K]
 
 pUCT (paper + MuZero), N(s) = sum of the valid children's visits, P = softmax of the
