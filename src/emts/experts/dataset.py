@@ -58,6 +58,15 @@ FORMAT = "emts-expert-demos"
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
 DEMO_ROOT = Path("runs/experts/data")  # where training looks for `emts experts collect` datasets by default
+EPISODE_DIR = "episodes"
+OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
+                "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
+OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
+# (optional, per episode) the state after the last step: Minari's observations include it (emts.experts.minari_io)
+FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ())}
+ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
+              "speed_mps": (np.float32, ()), "dones": (np.bool_, ()), "front_dist_m": (np.float32, ()),
+              "lane_index": (np.int16, ()), "road": (None, ())}
 
 
 def recorded_datasets(scenario: str, protocol: str) -> list[Path]:
@@ -71,15 +80,6 @@ def recorded_datasets(scenario: str, protocol: str) -> list[Path]:
         if meta.get("complete") and (meta.get("env_config") or {}).get("protocol", "strict") == protocol:
             out.append(manifest.parent)
     return out
-EPISODE_DIR = "episodes"
-OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
-                "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
-OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
-# (optional, per episode) the state after the last step: Minari's observations include it (emts.experts.minari_io)
-FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ())}
-ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
-              "speed_mps": (np.float32, ()), "dones": (np.bool_, ()), "front_dist_m": (np.float32, ()),
-              "lane_index": (np.int16, ()), "road": (None, ())}
 
 
 def episode_path(root: str | Path, seed: int) -> Path:

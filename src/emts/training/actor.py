@@ -17,6 +17,7 @@ image, speed, progress of B decisions):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -88,12 +89,8 @@ class Actor:
             obs = batched(obs, speeds, progress)
         settings = self.settings
         if params.simulations and params.simulations != settings.num_simulations:
-            import dataclasses
-
             settings = dataclasses.replace(settings, num_simulations=int(params.simulations))
         if not params.noise and (settings.root_exploration_fraction > 0.0 or settings.gumbel_scale > 0.0):
-            import dataclasses
-
             # evaluation: no root noise, and a Gumbel root picks greedily (g = 0)
             settings = dataclasses.replace(settings, root_exploration_fraction=0.0, gumbel_scale=0.0)
         was_training = self.net.training

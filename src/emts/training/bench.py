@@ -239,7 +239,7 @@ def bench_eval(cfg, settings: list[tuple[int, int]], episodes: int, rounds: int 
              "completion_rate": summaries[(w, g)]["completion_rate"]} for w, g in settings]
     return {"bench": "eval", "algo": cfg.algo, "scenario": cfg.scenario, "protocol": cfg.env.protocol,
             "episodes": len(seeds), "rounds": rounds, "simulations": cfg.search.num_simulations,
-            "samples": cfg.search.num_samples, "checkpoint": checkpoint, "settings": rows,
+            "samples": search_settings(cfg, parts.adapter).num_samples, "checkpoint": checkpoint, "settings": rows,
             "load_average_1min": [load0, _load()], "cpus": os.cpu_count()}
 
 
