@@ -318,6 +318,14 @@ def test_bench_plan_json():
     assert out["root_simulations_per_second"] == pytest.approx(20 / (out["median_ms"] / 1e3), rel=1e-6)
 
 
+def test_bench_plan_gumbel_root_json():
+    r = run_cli("bench", "plan", "--batch", "2", "--simulations", "8", "--samples", "5", "--repeats", "3",
+                "--root-selection", "gumbel", "--max-considered", "4", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["root_selection"] == "gumbel" and out["simulations"] == 8
+
+
 @pytest.mark.parametrize("args, needle", [(["--settings", "2by1"], "WORKERSxGROUPS"), (["--settings", "0x1"], "WORKERSxGROUPS"),
                                           (["--scenario", "toy"], "choose highway"), (["--episodes", "0"], "at least 1")])
 def test_bench_eval_bad_input_is_one_line(args, needle, capsys):

@@ -123,7 +123,8 @@ def cmd_bench_plan(args) -> int:
     cfg = load_train_config(args, scenario=args.scenario)
     from emts.config import replace
 
-    cfg = replace(cfg, search=replace(cfg.search, num_simulations=args.simulations, num_samples=args.samples))
+    cfg = replace(cfg, search=replace(cfg.search, num_simulations=args.simulations, num_samples=args.samples,
+                                      root_selection=args.root_selection, max_considered=args.max_considered))
     res = bench_plan(cfg, args.batch, args.repeats, checkpoint=args.checkpoint, rounds=args.rounds)
     print_result(res, args.json)
     return 0
@@ -185,6 +186,9 @@ def register_bench(bench) -> None:
     p.add_argument("--batch", type=int, default=1, help="roots planned together (B)")
     p.add_argument("--simulations", type=int, default=100)
     p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--root-selection", choices=("puct", "gumbel"), default="puct",
+                   help="root: pUCT or Gumbel MuZero's sequential halving (--search.root_selection)")
+    p.add_argument("--max-considered", type=int, default=16, help="m, the children a Gumbel root considers")
     p.add_argument("--repeats", type=int, default=50, help="timed decisions per round")
     p.add_argument("--rounds", type=int, default=3, help="rounds; the best round median is reported")
     p.add_argument("--checkpoint", default=None, help="use a trained run's network (default: random weights)")
