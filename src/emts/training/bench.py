@@ -65,7 +65,8 @@ def bench_plan(cfg, batch: int, repeats: int = 50, warmup: int = 5, checkpoint: 
     from emts.training.components import component_name
 
     return {"bench": "plan", "algo": cfg.algo, "batch": batch, "simulations": settings.num_simulations,
-            "samples": settings.num_samples, "root_selection": settings.root_selection, "repeats": repeats, "rounds": rounds, "median_ms": 1e3 * med,
+            "samples": settings.num_samples, "root_selection": settings.root_selection, "repeats": repeats,
+            "rounds": rounds, "median_ms": 1e3 * med,
             "p10_ms": 1e3 * float(np.percentile(times, 10)), "p90_ms": 1e3 * float(np.percentile(times, 90)),
             "root_simulations_per_second": batch * settings.num_simulations / med,
             "decisions_per_second": batch / med, "network_parameters": count_parameters(net),
