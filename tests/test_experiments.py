@@ -446,6 +446,30 @@ def test_a_cell_stopped_after_its_last_checkpoint_but_before_its_last_evaluation
     assert len(again) == len(full) and again[-1].split(",")[0] == str(budget_steps)
 
 
+def test_a_cell_whose_checkpoints_are_gone_restarts_from_0_and_keeps_the_committed_curve(tmp_path, capsys):
+    """runs/ replaced under a partial cell: the restart from 0 moves the lost run's committed files
+    to superseded/1/ instead of overwriting them; status and the figure read only the new run."""
+    short = write_grid(tmp_path, TOY_GRID.format(budget=1000), "short.yaml")
+    longer = write_grid(tmp_path, TOY_GRID.format(budget=1500), "long.yaml")
+    folders = ["--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]
+    assert main(["experiment", "run", str(short), "--cells", "toy/emts/seed0", *folders]) == 0
+    res = tmp_path / "results" / "toy" / "emts" / "seed0"
+    first = (res / "eval.csv").read_text()
+    shutil.rmtree(tmp_path / "runs")  # the machine was replaced; under the longer budget the cell is partial
+    capsys.readouterr()
+    assert main(["experiment", "run", str(longer), "--cells", "toy/emts/seed0", *folders]) == 0
+    err = capsys.readouterr().err
+    assert "checkpoints are gone" in err and "superseded/1" in err, err
+    kept = res / "superseded" / "1"
+    assert (kept / "eval.csv").read_text() == first
+    assert {"cell.json", "config.json", "run_info.json", "train.csv"} <= {p.name for p in kept.iterdir()}
+    assert json.loads((res / "cell.json").read_text())["done"]
+    assert [s["from_env_steps"] for s in json.loads((res / "cell.json").read_text())["sessions"]] == [0]
+    fig = tmp_path / "fig"
+    assert main(["figures", str(tmp_path / "results"), "--out", str(fig)]) == 0
+    assert [r["runs"] for r in json.loads((fig / "comparison.json").read_text())] == [1]
+
+
 def test_final_evaluation_env_is_the_cells_env_with_its_settings(tmp_path, capsys):
     from emts.experiments.grid import final_env, load_grid, train_config
     from emts.training import build

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from emts.errors import UserError
+from emts.experiments.export import SUPERSEDED_DIR
 
 EVAL_CSV_NAMES = ("eval.csv", "evaluation.csv")
 SCENARIO_ORDER = ("intersection", "highway", "roundabout")  # the paper's column order
@@ -49,7 +50,9 @@ def _find_runs(paths: list[str]) -> list[Path]:
         if (p / "run_info.json").is_file():
             runs.append(p)
         else:
-            runs.extend(sorted(q.parent for q in p.rglob("run_info.json")))
+            # a grid cell's superseded/ holds an earlier run of the same seed whose checkpoints were lost
+            runs.extend(sorted(q.parent for q in p.rglob("run_info.json")
+                               if SUPERSEDED_DIR not in q.relative_to(p).parts))
     if not runs:
         raise UserError(f"no runs (folders with run_info.json) under {', '.join(paths)}")
     return runs

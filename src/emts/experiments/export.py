@@ -8,6 +8,9 @@
     config.json         the run's full TrainConfig
     run_info.json       seed, package versions, git commit, command line of the latest session
     cell.json           grid, cell, budget, env steps reached, the best evaluation, every session
+    superseded/<k>/     the files above from an earlier run of this cell whose checkpoints were lost
+                        (runs/ replaced) before it finished: kept when the cell starts again from 0,
+                        read by neither the status nor the figure
 
 Rows a run logged after its last complete checkpoint are left out: a resumed run redoes them.
 """
@@ -17,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -26,6 +30,25 @@ from emts.utils.io import atomic_write_json, atomic_write_text
 
 CSV_FILES = ("eval.csv", "eval_episodes.csv", "train.csv")
 JSON_FILES = ("config.json", "run_info.json")
+SUPERSEDED_DIR = "superseded"
+
+
+def supersede_results(cell: Cell, layout: Layout) -> Path | None:
+    """Move the cell's committed files into ``superseded/<k>/`` (k = 1, 2, ...) before the cell
+    trains again from 0, so the restart never overwrites the curve a lost run committed; None
+    if nothing was committed."""
+    res = layout.results_dir(cell)
+    files = [p for p in sorted(res.iterdir()) if p.is_file()] if res.is_dir() else []
+    if not files:
+        return None
+    k = 1
+    while (res / SUPERSEDED_DIR / str(k)).exists():
+        k += 1
+    dest = res / SUPERSEDED_DIR / str(k)
+    dest.mkdir(parents=True)
+    for f in files:
+        shutil.move(str(f), str(dest / f.name))
+    return dest
 
 
 def _csv_upto(path: Path, env_steps: int) -> str | None:

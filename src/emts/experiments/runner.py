@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from emts.errors import UserError
-from emts.experiments.export import export_cell
+from emts.experiments.export import export_cell, supersede_results
 from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, final_env, train_config
 from emts.experiments.state import Layout, cell_state, checkpoint_state, final_path
 from emts.utils.io import atomic_write_json, atomic_write_text
@@ -182,8 +182,9 @@ class Runner:
         if resume:
             self.log(f"{tag} {cell.id}: resuming at {start_steps} of {cell.env_steps} env steps")
         elif st.committed_env_steps >= 0:
+            kept = supersede_results(cell, self.layout)
             self.log(f"{tag} {cell.id}: its checkpoints are gone (runs/ was replaced); training it again from 0 "
-                     f"(the committed curve reached {st.committed_env_steps})")
+                     f"(the committed curve reached {st.committed_env_steps}; kept in {kept})")
         else:
             self.log(f"{tag} {cell.id}: training 0 -> {cell.env_steps} env steps")
         if not self.ensure_demonstrations(cell, tag):
