@@ -145,3 +145,30 @@ def test_episode_tally_counts_steps_return_speed_and_standing_decisions():
     assert r.stopped_decisions == 2  # decisions 2 and 3 started below 2 km/h; the first never counts
     assert r.mean_speed_kmh == (0 * 10 + 1 * 10 + 30 * 5) / 25 and r.success and not r.worker_failure
     assert r.route_length_m == 80.0
+
+
+def test_search_snapshot_restores_rewritten_search_fields_of_live_trajectories_only():
+    """Reanalysis rewrites the search fields in memory; a checkpoint keeps them as a snapshot that
+    is written back over the same trajectories (matched by id and length) of a rebuilt buffer."""
+    rng = np.random.default_rng(3)
+    trajs = [random_traj(rng, n) for n in (5, 7, 4)]
+    buf = ReplayBuffer(SPEC, 16)  # 5 + 7 + 4 = 16 decisions: all live
+    for t in trajs:
+        buf.add(t)
+    assert set(buf.search_fields()) == {"root_value", "children", "visits", "valid", "log_p_me", "expert_latents"}
+    buf.data["visits"][:] += 100  # what a reanalysis does to every live decision
+    buf.data["root_value"][:] = 7.0
+    snap = buf.search_snapshot()
+    assert list(snap["traj_ids"]) == [0, 1, 2] and list(snap["traj_lengths"]) == [5, 7, 4]
+    assert snap["visits"].shape == (16, 20)
+
+    rebuilt = ReplayBuffer(SPEC, 16)
+    for t in trajs:
+        rebuilt.add(t)  # the stored originals, as the replay chunks hold them
+    assert rebuilt.data["root_value"].max() < 7.0
+    snap["traj_lengths"][2] = 3  # a trajectory whose length no longer matches is left as stored
+    snap = {k: (v[:15] if k not in ("traj_ids", "traj_lengths") else v) for k, v in snap.items()}
+    assert rebuilt.apply_search_snapshot(snap) == 12
+    np.testing.assert_array_equal(rebuilt.data["visits"][:12], buf.data["visits"][:12])
+    assert (rebuilt.data["root_value"][:12] == 7.0).all() and (rebuilt.data["root_value"][12:] < 7.0).all()
+    np.testing.assert_array_equal(rebuilt.data["obs"], buf.data["obs"])  # observations are never touched

@@ -531,6 +531,43 @@ def test_consistency_loss_trains_end_to_end_and_is_logged(tmp_path):
         train(toy_config("efficient-imitate", env_steps=100, learner={"consistency_weight": 1.0}), tmp_path / "ei")
 
 
+def test_reanalysis_refreshes_stored_searches_and_a_resume_keeps_them(tmp_path):
+    """`--targets.reanalyse_fraction`: learner batches search stored decisions again with the
+    current network and overwrite their search statistics; the checkpoint keeps those (replay
+    chunks hold the first searches), so a resumed run trains on the refreshed ones."""
+    from emts.training.checkpoint import SEARCHES_FILE, latest_checkpoint
+    from emts.training.replay import ReplayStore
+    from emts.training.trainer import Trainer, train
+
+    cfg = toy_config("emts", env_steps=1200, eval={"episodes": 2, "every_env_steps": 1200},
+                     targets={"reanalyse_fraction": 0.25}, checkpoint={"every_env_steps": 200})
+    res = train(cfg, tmp_path / "run")  # frequent checkpoints: most trajectories reach a chunk before a refresh
+    updates = res.counters.learner_steps
+    assert updates > 0 and 0 < res.counters.reanalysed <= updates * 16  # at most a quarter of 64 per batch
+    ckpt = latest_checkpoint(tmp_path / "run")
+    assert (ckpt / SEARCHES_FILE).is_file()
+    state = json.loads((ckpt / "state.json").read_text())
+    as_first_stored = ReplayStore(tmp_path / "run" / "replay").restore(state["replay"])
+    tr = Trainer.resume(tmp_path / "run")
+    try:
+        assert tr.counters.reanalysed == res.counters.reanalysed
+        assert tr.replay.num_decisions == as_first_stored.num_decisions
+        live = np.flatnonzero(tr.replay.data["live"])
+        changed = (tr.replay.data["visits"][live] != as_first_stored.data["visits"][live]).any(-1)
+        assert changed.sum() > 0.1 * res.counters.reanalysed, (changed.sum(), res.counters.reanalysed)
+        np.testing.assert_array_equal(tr.replay.data["action"][live], as_first_stored.data["action"][live])
+        # each refreshed search spent the run's simulations (toy preset) on valid children only
+        refreshed = live[changed]
+        visits = tr.replay.data["visits"][refreshed]
+        assert (visits.sum(-1) == cfg.search.num_simulations).all()
+        assert (visits[~tr.replay.data["valid"][refreshed]] == 0).all()
+        assert tr.reanalyse_actor.rng.bit_generator.state == state["rng"]["reanalyse_actor"]
+    finally:
+        tr.close()
+    with pytest.raises(UserError, match="reanalyse_fraction is not available with efficient-imitate"):
+        train(toy_config("efficient-imitate", env_steps=100, targets={"reanalyse_fraction": 0.5}), tmp_path / "ei")
+
+
 def test_the_simulations_ramp_reaches_the_search_at_every_step(tmp_path):
     """search.simulations_start ramps linearly to num_simulations; a checkpoint's agent plans
     with the ramp's value at its env step (as the trainer's acting parameters do)."""

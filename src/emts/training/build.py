@@ -82,8 +82,12 @@ def train_seed_limit(cfg: TrainConfig) -> int:
 def replay_spec(cfg: TrainConfig, parts: Parts, k: int) -> ReplaySpec:
     n_exp = int(parts.experts.num_experts) if parts.experts is not None else 0
     d = int(parts.experts.latent_dim) if parts.experts is not None else 0
-    net = parts.network_config
-    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, stored_inputs(net),
+    from emts.observation import INPUTS
+
+    read = stored_inputs(parts.network_config)
+    # reanalysis plans again from stored decisions, and planning always needs the speed (skills decode at it)
+    inputs = tuple(n for n in INPUTS if n in read or (n == "speed" and cfg.targets.reanalyse_fraction > 0))
+    return ReplaySpec(obs_shape(cfg), parts.adapter.action_width, k, n_exp, d, inputs,
                       improved_policy=cfg.search.root_selection == "gumbel")
 
 

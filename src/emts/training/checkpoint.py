@@ -120,37 +120,54 @@ STATE_FORMAT = 1
 
 class RunRandomness:
     """Every random stream of a run, so a resumed run draws what the uninterrupted one would:
-    the self-play and evaluation actors' torch and numpy generators, the learner's torch
-    generator, the replay sampler and the episode-seed generator (and torch's global state)."""
+    the self-play, evaluation (and reanalysis) actors' torch and numpy generators, the learner's
+    torch generator, the replay sampler and the episode-seed generator (and torch's global state)."""
 
-    def __init__(self, actor, eval_actor, learner, sample_rng, seed_rng):
+    def __init__(self, actor, eval_actor, learner, sample_rng, seed_rng, reanalyse_actor=None):
         self.actor, self.eval_actor, self.learner = actor, eval_actor, learner
         self.sample_rng, self.seed_rng = sample_rng, seed_rng
+        self.actors = {"actor": actor, "eval_actor": eval_actor}
+        if reanalyse_actor is not None:
+            self.actors["reanalyse_actor"] = reanalyse_actor
 
     def numpy_states(self) -> dict:
-        return {"actor": self.actor.rng.bit_generator.state, "eval_actor": self.eval_actor.rng.bit_generator.state,
+        return {**{k: a.rng.bit_generator.state for k, a in self.actors.items()},
                 "sample": self.sample_rng.bit_generator.state, "seeds": self.seed_rng.bit_generator.state}
 
     def torch_states(self) -> dict[str, torch.Tensor]:
-        return {"actor": self.actor.gen.get_state(), "eval_actor": self.eval_actor.gen.get_state(),
+        return {**{k: a.gen.get_state() for k, a in self.actors.items()},
                 "learner": self.learner.gen.get_state(), "torch_global": torch.get_rng_state()}
 
     def restore(self, numpy_states: dict, tensors: dict[str, torch.Tensor]) -> None:
-        self.actor.gen.set_state(tensors["rng.actor"])
-        self.eval_actor.gen.set_state(tensors["rng.eval_actor"])
         self.learner.gen.set_state(tensors["rng.learner"])
         torch.set_rng_state(tensors["rng.torch_global"])
-        for gen, key in ((self.actor.rng, "actor"), (self.eval_actor.rng, "eval_actor"), (self.sample_rng, "sample"),
-                         (self.seed_rng, "seeds")):
+        for key, actor in self.actors.items():
+            if f"rng.{key}" in tensors:  # a run that turned reanalysis on at a resume has no stream for it yet
+                actor.gen.set_state(tensors[f"rng.{key}"])
+                actor.rng.bit_generator.state = numpy_states[key]
+        for gen, key in ((self.sample_rng, "sample"), (self.seed_rng, "seeds")):
             gen.bit_generator.state = numpy_states[key]
 
 
+SEARCHES_FILE = "searches.npz"  # reanalysed search statistics of the live replay (targets.reanalyse_fraction)
+
+
 def save_run(run_dir: Path, env_steps: int, state: dict, net, optimizer, randomness: RunRandomness, replay, store,
-             keep: int) -> Path:
+             keep: int, searches: bool = False) -> Path:
     """One checkpoint of a run: ``state`` (config, counters, schedules, evaluations, components;
     JSON) plus the replay synced to its chunk files, the RNG states, the network and the
-    optimiser; replay chunks no kept checkpoint names are deleted."""
+    optimiser; replay chunks no kept checkpoint names are deleted. ``searches``: also the live
+    replay's search statistics (chunks are written once; reanalysis rewrites those fields)."""
     state = {"format": STATE_FORMAT, **state, "replay": store.sync(replay), "rng": randomness.numpy_states()}
+    if searches:  # inside the checkpoint directory before latest.json names it
+        import numpy as np
+
+        from emts.utils.io import atomic_path
+
+        path = checkpoints_dir(run_dir) / f"ckpt_{env_steps:012d}"
+        path.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path / SEARCHES_FILE, suffix=".tmp.npz") as tmp:
+            np.savez(tmp, **replay.search_snapshot())
     path = save_training_checkpoint(run_dir, f"ckpt_{env_steps:012d}", net, optimizer, randomness.torch_states(), state,
                                     keep=keep)
     live = {ch["file"] for st in kept_checkpoint_states(run_dir) for ch in st.get("replay", {}).get("chunks", [])}
@@ -171,7 +188,17 @@ def restore_run(ckpt: Path, state: dict, net, network_config, optimizer, randomn
     _, tensors, meta = read_training_checkpoint(ckpt)
     load_optimizer(optimizer, tensors, meta)
     randomness.restore(state["rng"], tensors)
-    return store.restore(state["replay"], capacity)
+    buf = store.restore(state["replay"], capacity)
+    if (ckpt / SEARCHES_FILE).is_file():
+        import numpy as np
+
+        try:
+            with np.load(ckpt / SEARCHES_FILE, allow_pickle=False) as z:
+                buf.apply_search_snapshot({k: z[k] for k in z.files})
+        except Exception as exc:
+            raise UserError(f"{ckpt / SEARCHES_FILE} is corrupt ({type(exc).__name__}); resume from an earlier "
+                            "checkpoint") from None
+    return buf
 
 
 def drop_interrupted_checkpoints(run_dir: Path, latest: Path) -> None:

@@ -139,6 +139,10 @@ class TargetConfig:
                                   choices=("exp", "exp_normalized", "linear"))
     timeout_is_terminal: bool = param(True, "a timeout ends the episode in the value target (the time limit is part "
                                       "of the task and carries a penalty); false bootstraps through it")
+    reanalyse_fraction: float = param(
+        0.0, "share of each learner batch's first decisions searched again with the current network just before the "
+        "update (MuZero Reanalyse): the fresh root children, visits, expert terms and root value replace the stored "
+        "ones, so this and later batches train on them; 0 = off", low=0.0, high=1.0)
 
 
 @dataclass(frozen=True)

@@ -204,6 +204,9 @@ class Imitation:
         if cfg.learner.consistency_weight > 0:
             raise UserError("--learner.consistency_weight is not available with efficient-imitate (its batches mix in "
                             "demonstration windows, which carry no later observations); set it to 0")
+        if cfg.targets.reanalyse_fraction > 0:
+            raise UserError("--targets.reanalyse_fraction is not available with efficient-imitate (its batches mix in "
+                            "demonstration windows, which have no stored search to redo); set it to 0")
         self.cfg = cfg
         self.net = net
         self.adapter = adapter

@@ -89,6 +89,9 @@ class Trajectory(NamedTuple):
         return int(self.data["reward"].shape[0])
 
 
+# what a decision's root search produced: reanalysis (targets.reanalyse_fraction) rewrites these in place
+SEARCH_FIELDS = ("root_value", "children", "visits", "valid", "improved_policy", "log_p_me", "expert_latents")
+
 # per-decision bookkeeping next to the data fields
 _INDEX_FIELDS = {"traj_end": np.dtype(np.int64), "traj_terminal": np.dtype(np.bool_),
                  "traj_bootstrap": np.dtype(np.float32), "live": np.dtype(np.bool_)}
@@ -184,6 +187,36 @@ class ReplayBuffer:
             data = {name: self.data[name][s:s + ln].copy() for name in self.spec.fields}
             out.append((tid, Trajectory(data, bool(self.data["traj_terminal"][s]), float(self.data["traj_bootstrap"][s]))))
         return out
+
+    # -- search statistics (reanalysis) ---------------------------------------------------
+    def search_fields(self) -> tuple[str, ...]:
+        return tuple(n for n in SEARCH_FIELDS if n in self.spec.fields)
+
+    def search_snapshot(self) -> dict[str, np.ndarray]:
+        """The search fields of every live decision (trajectories oldest first) with their ids and
+        lengths: what a checkpoint keeps of reanalysis, since replay chunks are written once."""
+        spans = list(self._trajs)
+        idx = np.concatenate([np.arange(s, s + ln) for _, s, ln in spans]) if spans else np.zeros(0, np.int64)
+        out = {name: self.data[name][idx] for name in self.search_fields()}
+        out["traj_ids"] = np.array([t for t, _, _ in spans], np.int64)
+        out["traj_lengths"] = np.array([ln for _, _, ln in spans], np.int64)
+        return out
+
+    def apply_search_snapshot(self, snap: dict[str, np.ndarray]) -> int:
+        """Write a :meth:`search_snapshot` back over the live trajectories it names (matched by id
+        and length; others are left as stored). Returns the decisions restored."""
+        offsets = np.concatenate([[0], np.cumsum(snap["traj_lengths"])])
+        where = {int(t): (int(offsets[i]), int(ln)) for i, (t, ln) in enumerate(zip(snap["traj_ids"], snap["traj_lengths"]))}
+        restored = 0
+        for tid, s, ln in self._trajs:
+            hit = where.get(tid)
+            if hit is None or hit[1] != ln:
+                continue
+            for name in self.search_fields():
+                if name in snap:
+                    self.data[name][s:s + ln] = snap[name][hit[0]:hit[0] + ln]
+            restored += ln
+        return restored
 
     # -- files ---------------------------------------------------------------------------
     def save(self, path: str | Path) -> None:

@@ -64,6 +64,7 @@ class Counters:
     last_ckpt_steps: int = -1
     sessions: int = 0
     actor_restarts: int = 0  # self-play actors restarted after dying (process / ray backends)
+    reanalysed: int = 0  # stored decisions searched again (targets.reanalyse_fraction)
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -98,7 +99,11 @@ class Trainer:
         self.eval_actor = Actor(self.net, self.adapter, settings, seed=cfg.seed + 2)
         self.sample_rng = np.random.default_rng(cfg.seed + 3)
         self.seed_rng = np.random.default_rng(cfg.seed + 4)
-        self.randomness = RunRandomness(self.actor, self.eval_actor, self.learner, self.sample_rng, self.seed_rng)
+        # reanalysis searches stored decisions again with the current network (targets.reanalyse_fraction)
+        self.reanalyse_actor = Actor(self.net, self.adapter, settings, seed=cfg.seed + 5) \
+            if cfg.targets.reanalyse_fraction > 0 else None
+        self.randomness = RunRandomness(self.actor, self.eval_actor, self.learner, self.sample_rng, self.seed_rng,
+                                        self.reanalyse_actor)
         self.spec = build.replay_spec(cfg, self.parts, settings.num_samples)
         self.store = ReplayStore(self.run_dir / "replay")
         self.replay = ReplayBuffer(self.spec, cfg.replay.capacity_decisions)
@@ -211,9 +216,28 @@ class Trainer:
             return self.extension.sample_batch(self.replay, batch_size, self.sample_rng)
         t = self.cfg.targets
         pos = self.replay.sample_positions(batch_size, self.sample_rng)
+        if self.reanalyse_actor is not None:
+            self.reanalyse(np.unique(pos[:max(1, round(t.reanalyse_fraction * batch_size))]))
         return make_unroll_batch(self.replay, pos, t.unroll_steps, t.discount, t.td_steps, self.policy_kind,
                                  t.posterior_lambda, t.posterior_visits,
                                  next_obs=self.cfg.learner.consistency_weight > 0)
+
+    def reanalyse(self, positions: np.ndarray) -> None:
+        """Search the stored decisions at flat replay ``positions`` [R] again with the current
+        network (the root children are sampled afresh, with self-play's root noise and the
+        schedules' present values) and write the new search statistics over the stored ones.
+        What was executed (``action``, ``reward``) stays: only the targets are refreshed."""
+        from emts.observation import from_replay
+
+        d, cpu0 = self.replay.data, time.process_time()
+        plan = self.reanalyse_actor.plan(from_replay(d, positions), self.act_params()._replace(random_child=0.0))
+        fresh = {"root_value": plan.root_value, "children": plan.children, "visits": plan.visits, "valid": plan.valid,
+                 "improved_policy": plan.improved_policy, "log_p_me": plan.log_p_me,
+                 "expert_latents": plan.expert_latents}
+        for name in self.replay.search_fields():
+            d[name][positions] = fresh[name]
+        self.counters.reanalysed += len(positions)
+        self.cpu["reanalysis"] = self.cpu.get("reanalysis", 0.0) + time.process_time() - cpu0
 
     def _wall(self) -> float:
         return self._wall0 + time.perf_counter() - self._t0
@@ -255,7 +279,7 @@ class Trainer:
         state = {"config": to_dict(self.cfg), "counters": c.to_json(), "schedules": self.schedule_values(),
                  "evals": self.evals, "components": self.component_names()}
         path = save_run(self.run_dir, c.env_steps, state, self.net, self.learner.optimizer, self.randomness,
-                        self.replay, self.store, self.cfg.checkpoint.keep)
+                        self.replay, self.store, self.cfg.checkpoint.keep, searches=self.reanalyse_actor is not None)
         c.last_ckpt_steps = c.env_steps
         self._ckpt_time = time.perf_counter()
         return path
