@@ -38,7 +38,7 @@ held_equal:
   eval:
     every_env_steps: 10000
     episodes: 24             # greedy, no root noise, the same seeds at every evaluation
-    workers: 2
+    workers: 4               # 1.2-1.45x the evaluation rate of 2 on 2 cores (docs/benchmarks.md, bench eval)
   selfplay: {workers: 4, groups: 2}
   checkpoint: {every_env_steps: 10000, every_minutes: 10.0, keep: 3}
   log: {tensorboard: false, every_decisions: 500}
