@@ -470,6 +470,34 @@ def test_a_cell_whose_checkpoints_are_gone_restarts_from_0_and_keeps_the_committ
     assert [r["runs"] for r in json.loads((fig / "comparison.json").read_text())] == [1]
 
 
+def test_a_changed_grid_blocks_resuming_and_rerun_changed_trains_the_cell_again(tmp_path, capsys):
+    """A cell whose committed run the grid now configures differently: status names the keys; a done
+    one stays done and a checkpointed partial one is blocked (exit 1) instead of being continued
+    under other settings; `--rerun-changed` keeps both aside and trains the cell again from 0."""
+    changed = TOY_GRID.replace("  log: {{progress: false}}", "  log: {{progress: false}}\n  learner: {{lr: 0.002}}")
+    grids = {name: write_grid(tmp_path, text.format(budget=budget), f"{name}.yaml")
+             for name, text, budget in (("first", TOY_GRID, 1000), ("lr_done", changed, 1000), ("lr_longer", changed, 1500))}
+    folders = ["--cells", "toy/emts/seed0", "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]
+    assert main(["experiment", "run", str(grids["first"]), *folders]) == 0
+    capsys.readouterr()
+    assert main(["experiment", "status", str(grids["lr_done"]), "--json", *folders]) == 0
+    cell = json.loads(capsys.readouterr().out)["cells"][0]
+    assert cell["state"] == "done" and cell["config_changed"] == ["learner.lr"]
+    assert main(["experiment", "run", str(grids["lr_done"]), *folders]) == 0
+    assert "1 done, 0 to train" in capsys.readouterr().err
+    assert main(["experiment", "run", str(grids["lr_longer"]), *folders]) == 1  # partial with a checkpoint
+    err = capsys.readouterr().err
+    assert "skipped: the grid now sets learner.lr differently" in err and "resuming" not in err, err
+    assert main(["experiment", "run", str(grids["lr_longer"]), "--rerun-changed", *folders]) == 0
+    err = capsys.readouterr().err
+    assert "training it again from 0" in err and "training 0 -> 1500" in err, err
+    res = tmp_path / "results" / "toy" / "emts" / "seed0"
+    assert json.loads((res / "superseded" / "1" / "config.json").read_text())["learner"]["lr"] == pytest.approx(1e-3)
+    assert json.loads((res / "config.json").read_text())["learner"]["lr"] == pytest.approx(2e-3)
+    assert json.loads((res / "cell.json").read_text())["done"]
+    assert (tmp_path / "runs" / "toy" / "emts" / "seed0.superseded1" / "checkpoints").is_dir()
+
+
 def test_final_evaluation_env_is_the_cells_env_with_its_settings(tmp_path, capsys):
     from emts.experiments.grid import final_env, load_grid, train_config
     from emts.training import build

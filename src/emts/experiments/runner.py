@@ -103,9 +103,10 @@ def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
 
 class Runner:
     def __init__(self, grid: Grid, layout: Layout, deadline: float | None, grace_s: float = 600.0, log=None,
-                 start_partial: bool = False):
+                 start_partial: bool = False, rerun_changed: bool = False):
         self.grid = grid
         self.start_partial = start_partial  # start cells that cannot finish by the deadline
+        self.rerun_changed = rerun_changed  # retrain cells whose committed run the grid now configures differently
         self.layout = layout
         self.deadline = deadline
         self.grace_s = grace_s
@@ -130,6 +131,11 @@ class Runner:
 
     def _run(self, cells: list[Cell]) -> list[CellOutcome]:
         states = {c.id: cell_state(c, self.layout, config_json(train_config(c))) for c in cells}
+        if self.rerun_changed:
+            for c in cells:
+                if states[c.id].config_changed:
+                    self._set_aside(c, states[c.id])
+                    states[c.id] = cell_state(c, self.layout, config_json(train_config(c)))
         # finish what was started first, then the missing cells in grid order (seed-major)
         todo = [c for c in cells if states[c.id].state == "partial"] + [c for c in cells if states[c.id].state == "missing"]
         done = [c for c in cells if states[c.id].state == "done"]
@@ -152,15 +158,31 @@ class Runner:
                 self.log(f"[{i + 1}/{len(todo)}] {cell.id}: not started: {note}")
                 outcomes.append(CellOutcome(cell, "skipped", st.env_steps, note))
                 continue
-            if st.config_changed:
+            if st.config_changed and st.checkpoint_env_steps >= 0:  # without checkpoints it starts from 0 anyway
                 note = (f"the grid now sets {', '.join(st.config_changed[:3])}{' ...' if len(st.config_changed) > 3 else ''}"
-                        f" differently from the run that started this cell; move {self.layout.results_dir(cell)} "
-                        f"and {self.layout.run_dir(cell)} away to restart it")
+                        f" differently from the run that started this cell; `--rerun-changed` trains it again "
+                        f"from 0 (its results and run are kept aside)")
                 self.log(f"[{i + 1}/{len(todo)}] {cell.id}: skipped: {note}")
                 outcomes.append(CellOutcome(cell, "blocked", st.env_steps, note))
                 continue
             outcomes.append(self._train_cell(cell, st, f"[{i + 1}/{len(todo)}]"))
         return outcomes
+
+    def _set_aside(self, cell: Cell, st) -> None:
+        """``--rerun-changed``: the cell's committed files to superseded/<k>/, its run directory to
+        SEED.superseded<k>, so it trains again from 0 under the grid's present settings."""
+        kept = supersede_results(cell, self.layout)
+        run_dir = self.layout.run_dir(cell)
+        moved = None
+        if run_dir.exists():
+            k = 1
+            while run_dir.with_name(f"{run_dir.name}.superseded{k}").exists():
+                k += 1
+            moved = run_dir.with_name(f"{run_dir.name}.superseded{k}")
+            run_dir.rename(moved)
+        self.log(f"{cell.id}: the grid now sets {', '.join(st.config_changed[:3])}"
+                 f"{' ...' if len(st.config_changed) > 3 else ''} differently; training it again from 0 "
+                 f"(results kept in {kept}, run moved to {moved})")
 
     def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
         from emts.utils.run_info import git_commit
