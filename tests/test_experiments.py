@@ -546,3 +546,17 @@ def test_a_metadrive_cell_trains_exports_and_gets_its_final_evaluation(tmp_path,
                  "--runs", str(tmp_path / "runs" / "tiny")]) == 0
     cell = json.loads(capsys.readouterr().out)["cells"][0]
     assert cell["state"] == "done" and cell["final_evaluations"]["heldout_maps"]["episodes"] == 1
+
+
+def test_config_changes_count_a_key_the_stored_run_lacks_at_its_default():
+    """A run committed before a key existed ran at that key's default: the grid setting it to
+    another value is a change; setting it to the default is not; execution keys never count."""
+    from emts.experiments.state import config_changes
+
+    old = {"search": {"num_simulations": 100}, "eval": {"workers": 2}}
+    new = {"search": {"num_simulations": 100, "root_selection": "gumbel", "max_considered": 16},
+           "eval": {"workers": 4}}
+    defaults = {"search": {"num_simulations": 100, "root_selection": "puct", "max_considered": 16}}
+    assert config_changes(old, new, defaults=defaults) == ["search.root_selection"]
+    assert config_changes(old, new) == []  # without defaults only the keys both configs hold are compared
+    assert config_changes(old, {"search": {"num_simulations": 50}}, defaults=defaults) == ["search.num_simulations"]

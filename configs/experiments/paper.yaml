@@ -59,6 +59,9 @@ algorithms:
       experts:                   # the expert schedules decay over the cell's budget
         alpha: {start: 0.5, end: 0.1, decay_steps: 150000}
         gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
+      # Gumbel MuZero's root over 8 of the K children, the same 100 simulations: ahead of pUCT on the paper
+      # highway and roundabout from 20 k env steps on (docs/journal/2026-12-17-gumbel-root-100-simulations.md)
+      search: {root_selection: gumbel, max_considered: 8}
   muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
   smz-discrete: {hours_per_cell: 5.0}        # K of the 49 actions sampled
   smz-continuous: {hours_per_cell: 5.0}      # K continuous actions sampled

@@ -106,16 +106,27 @@ def checkpoint_state(run_dir: Path) -> dict | None:
         return None
 
 
-def config_changes(old: dict, new: dict, prefix: str = "") -> list[str]:
-    """Leaf keys present in both configs whose values differ, except the execution-only ones."""
+_MISSING = object()
+
+
+def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None = None) -> list[str]:
+    """Leaf keys whose values differ between a stored run config and the grid's, except the
+    execution-only ones. A key the stored config lacks (added to emts after that run) counts at its
+    ``defaults`` value, which is what the run used; without ``defaults`` it is skipped."""
     out = []
-    for k in sorted(set(old) & set(new)):
+    for k in sorted(set(new) if defaults is not None else set(old) & set(new)):
         key = prefix + k
         if any(key == e or (e.endswith(".") and key.startswith(e)) for e in EXECUTION_KEYS):
             continue
-        a, b = old[k], new[k]
+        a = old.get(k, _MISSING)
+        if a is _MISSING:
+            a = defaults.get(k, _MISSING) if isinstance(defaults, dict) else _MISSING
+            if a is _MISSING:
+                continue
+        b = new[k]
         if isinstance(a, dict) and isinstance(b, dict):
-            out.extend(config_changes(a, b, key + "."))
+            sub = defaults.get(k) if isinstance(defaults, dict) else None
+            out.extend(config_changes(a, b, key + ".", sub if isinstance(sub, dict) else ({} if defaults is not None else None)))
         elif a != b:
             out.append(key)
     return out
@@ -148,6 +159,9 @@ def cell_state(cell: Cell, layout: Layout, expected_config: dict | None = None) 
         if old is None and st is not None:
             old = st.get("config")
         if old is not None:
-            changed = tuple(config_changes(old, expected_config))
+            from emts.config import to_dict
+            from emts.training.config import TrainConfig
+
+            changed = tuple(config_changes(old, expected_config, defaults=to_dict(TrainConfig())))
     evaluated = bool(st) and int(st["counters"].get("last_eval_steps", -1)) == k_steps
     return CellState(cell, state, max(c_steps, k_steps, 0), c_steps, k_steps, dict(last), changed, evaluated)
