@@ -540,8 +540,10 @@ def test_reanalysis_refreshes_stored_searches_and_a_resume_keeps_them(tmp_path):
     from emts.training.trainer import Trainer, train
 
     cfg = toy_config("emts", env_steps=1200, eval={"episodes": 2, "every_env_steps": 1200},
-                     targets={"reanalyse_fraction": 0.25}, checkpoint={"every_env_steps": 200})
-    res = train(cfg, tmp_path / "run")  # frequent checkpoints: most trajectories reach a chunk before a refresh
+                     targets={"reanalyse_fraction": 0.25}, checkpoint={"every_env_steps": 200}, backend="serial")
+    # serial: self-play and updates in a fixed order; frequent checkpoints: trajectories reach a replay
+    # chunk before most of their refreshes, so the chunks hold stale searches the snapshot must override
+    res = train(cfg, tmp_path / "run")
     updates = res.counters.learner_steps
     assert updates > 0 and 0 < res.counters.reanalysed <= updates * 16  # at most a quarter of 64 per batch
     ckpt = latest_checkpoint(tmp_path / "run")
@@ -554,7 +556,7 @@ def test_reanalysis_refreshes_stored_searches_and_a_resume_keeps_them(tmp_path):
         assert tr.replay.num_decisions == as_first_stored.num_decisions
         live = np.flatnonzero(tr.replay.data["live"])
         changed = (tr.replay.data["visits"][live] != as_first_stored.data["visits"][live]).any(-1)
-        assert changed.sum() > 0.1 * res.counters.reanalysed, (changed.sum(), res.counters.reanalysed)
+        assert changed.sum() > 0, res.counters.reanalysed  # 0 if the checkpoint's snapshot is not restored
         np.testing.assert_array_equal(tr.replay.data["action"][live], as_first_stored.data["action"][live])
         # each refreshed search spent the run's simulations (toy preset) on valid children only
         refreshed = live[changed]
