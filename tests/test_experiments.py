@@ -449,8 +449,8 @@ def test_a_cell_stopped_after_its_last_checkpoint_but_before_its_last_evaluation
 def test_a_cell_whose_checkpoints_are_gone_restarts_from_0_and_keeps_the_committed_curve(tmp_path, capsys):
     """runs/ replaced under a partial cell: the restart from 0 moves the lost run's committed files
     to superseded/1/ instead of overwriting them; status and the figure read only the new run."""
-    short = write_grid(tmp_path, TOY_GRID.format(budget=1000), "short.yaml")
-    longer = write_grid(tmp_path, TOY_GRID.format(budget=1500), "long.yaml")
+    short = write_grid(tmp_path, TOY_GRID.format(budget=500), "short.yaml")
+    longer = write_grid(tmp_path, TOY_GRID.format(budget=1000), "long.yaml")
     folders = ["--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]
     assert main(["experiment", "run", str(short), "--cells", "toy/emts/seed0", *folders]) == 0
     res = tmp_path / "results" / "toy" / "emts" / "seed0"
@@ -476,7 +476,7 @@ def test_a_changed_grid_blocks_resuming_and_rerun_changed_trains_the_cell_again(
     under other settings; `--rerun-changed` keeps both aside and trains the cell again from 0."""
     changed = TOY_GRID.replace("  log: {{progress: false}}", "  log: {{progress: false}}\n  learner: {{lr: 0.002}}")
     grids = {name: write_grid(tmp_path, text.format(budget=budget), f"{name}.yaml")
-             for name, text, budget in (("first", TOY_GRID, 1000), ("lr_done", changed, 1000), ("lr_longer", changed, 1500))}
+             for name, text, budget in (("first", TOY_GRID, 500), ("lr_done", changed, 500), ("lr_longer", changed, 1000))}
     folders = ["--cells", "toy/emts/seed0", "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]
     assert main(["experiment", "run", str(grids["first"]), *folders]) == 0
     capsys.readouterr()
@@ -490,7 +490,7 @@ def test_a_changed_grid_blocks_resuming_and_rerun_changed_trains_the_cell_again(
     assert "skipped: the grid now sets learner.lr differently" in err and "resuming" not in err, err
     assert main(["experiment", "run", str(grids["lr_longer"]), "--rerun-changed", *folders]) == 0
     err = capsys.readouterr().err
-    assert "training it again from 0" in err and "training 0 -> 1500" in err, err
+    assert "training it again from 0" in err and "training 0 -> 1000" in err, err
     res = tmp_path / "results" / "toy" / "emts" / "seed0"
     assert json.loads((res / "superseded" / "1" / "config.json").read_text())["learner"]["lr"] == pytest.approx(1e-3)
     assert json.loads((res / "config.json").read_text())["learner"]["lr"] == pytest.approx(2e-3)
