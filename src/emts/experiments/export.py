@@ -33,6 +33,14 @@ JSON_FILES = ("config.json", "run_info.json")
 SUPERSEDED_DIR = "superseded"
 
 
+def first_free(path_of) -> Path:
+    """``path_of(k)`` for the smallest k = 1, 2, ... that does not exist yet."""
+    k = 1
+    while path_of(k).exists():
+        k += 1
+    return path_of(k)
+
+
 def supersede_results(cell: Cell, layout: Layout) -> Path | None:
     """Move the cell's committed files into ``superseded/<k>/`` (k = 1, 2, ...) before the cell
     trains again from 0, so the restart never overwrites the curve a lost run committed; None
@@ -41,10 +49,7 @@ def supersede_results(cell: Cell, layout: Layout) -> Path | None:
     files = [p for p in sorted(res.iterdir()) if p.is_file()] if res.is_dir() else []
     if not files:
         return None
-    k = 1
-    while (res / SUPERSEDED_DIR / str(k)).exists():
-        k += 1
-    dest = res / SUPERSEDED_DIR / str(k)
+    dest = first_free(lambda k: res / SUPERSEDED_DIR / str(k))
     dest.mkdir(parents=True)
     for f in files:
         shutil.move(str(f), str(dest / f.name))

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from emts.errors import UserError
-from emts.experiments.export import export_cell, supersede_results
+from emts.experiments.export import export_cell, first_free, supersede_results
 from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, final_env, train_config
 from emts.experiments.state import Layout, cell_state, checkpoint_state, final_path
 from emts.utils.io import atomic_write_json, atomic_write_text
@@ -175,10 +175,7 @@ class Runner:
         run_dir = self.layout.run_dir(cell)
         moved = None
         if run_dir.exists():
-            k = 1
-            while run_dir.with_name(f"{run_dir.name}.superseded{k}").exists():
-                k += 1
-            moved = run_dir.with_name(f"{run_dir.name}.superseded{k}")
+            moved = first_free(lambda k: run_dir.with_name(f"{run_dir.name}.superseded{k}"))
             run_dir.rename(moved)
         self.log(f"{cell.id}: the grid now sets {', '.join(st.config_changed[:3])}"
                  f"{' ...' if len(st.config_changed) > 3 else ''} differently; training it again from 0 "

@@ -106,27 +106,22 @@ def checkpoint_state(run_dir: Path) -> dict | None:
         return None
 
 
-_MISSING = object()
-
-
 def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None = None) -> list[str]:
-    """Leaf keys whose values differ between a stored run config and the grid's, except the
-    execution-only ones. A key the stored config lacks (added to emts after that run) counts at its
-    ``defaults`` value, which is what the run used; without ``defaults`` it is skipped."""
+    """Leaf keys present in both configs whose values differ, except the execution-only ones. With
+    ``defaults``, a key the stored config lacks (added to emts after that run) counts at its default,
+    which is what the run used."""
+    if defaults is not None:
+        from emts.training.presets import merge
+
+        old = merge(defaults, old)
     out = []
-    for k in sorted(set(new) if defaults is not None else set(old) & set(new)):
+    for k in sorted(set(old) & set(new)):
         key = prefix + k
         if any(key == e or (e.endswith(".") and key.startswith(e)) for e in EXECUTION_KEYS):
             continue
-        a = old.get(k, _MISSING)
-        if a is _MISSING:
-            a = defaults.get(k, _MISSING) if isinstance(defaults, dict) else _MISSING
-            if a is _MISSING:
-                continue
-        b = new[k]
+        a, b = old[k], new[k]
         if isinstance(a, dict) and isinstance(b, dict):
-            sub = defaults.get(k) if isinstance(defaults, dict) else None
-            out.extend(config_changes(a, b, key + ".", sub if isinstance(sub, dict) else ({} if defaults is not None else None)))
+            out.extend(config_changes(a, b, key + "."))
         elif a != b:
             out.append(key)
     return out
