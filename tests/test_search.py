@@ -378,6 +378,22 @@ def test_emts_root_prior_hand_computed_and_stable():
     np.testing.assert_allclose(got, [0.25 * m / m.sum() + 0.75 * f[0]])
 
 
+def test_emts_root_prior_weighted_max_over_experts():
+    """Weights m_n scale each expert inside the max by m_n / max m: uniform weights are the
+    paper's max, and a down-weighted sharp expert no longer leads where it peaks."""
+    f = np.array([[0.5, 0.3, 0.2]])
+    e = np.array([[[0.1, 0.8, 0.1], [0.6, 0.2, 0.2]]])
+    np.testing.assert_allclose(emts_root_prior(np.log(f), np.log(e), 0.25, weights=np.array([2.0, 2.0])),
+                               emts_root_prior(np.log(f), np.log(e), 0.25))
+    got = np.exp(emts_root_prior(np.log(f), np.log(e), 0.25, weights=np.array([1.0, 0.25])))
+    m = np.array([max(0.1, 0.15), max(0.8, 0.05), max(0.1, 0.05)])  # expert 1 at a quarter
+    np.testing.assert_allclose(got, [0.25 * m + 0.75 * f[0]])
+    np.testing.assert_allclose(np.exp(emts_root_prior(np.log(f), np.log(e), 1.0, weights=np.array([0.0, 1.0]))),
+                               [[0.6, 0.2, 0.2]])  # weight 0: that expert never leads
+    with pytest.raises(ValueError, match="weights"):
+        emts_root_prior(np.log(f), np.log(e), 0.25, weights=np.array([1.0]))
+
+
 def test_emts_root_sampling_mixture_and_density():
     rng = np.random.default_rng(0)
     b, n_exp, k = 4, 3, 2000

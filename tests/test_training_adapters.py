@@ -269,6 +269,27 @@ def test_primitive_children_fill_the_last_root_slots(m):
     np.testing.assert_allclose(p[:, :-m] / p[:, :-m].sum(1, keepdims=True), q[:, :-m] / q[:, :-m].sum(1, keepdims=True))
 
 
+def test_expert_children_are_the_intentions_in_the_first_slots_with_primitives_last():
+    """``expert_children``: slots 0..N-1 hold the experts' latents exactly (source n), the
+    primitives keep the last M slots, the draws fill the middle; with the untrained network's
+    wide f and gamma > 0 the intentions carry the largest prior."""
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=0.5)
+    params = params._replace(expert_children=True, primitive_children=2)
+    obs, speeds = torch.zeros(3, 1, 8, 8, dtype=torch.uint8), torch.tensor([3.0, 5.0, 8.0])
+    with torch.inference_mode():
+        kids = adapter.root_children(net, net.initial_inference(obs), Observation(obs, speeds), 8,
+                                     torch.Generator().manual_seed(0), np.random.default_rng(0), params)
+    np.testing.assert_allclose(kids.actions[:, :2], experts.latents(obs, speeds).numpy(), atol=1e-6)
+    np.testing.assert_array_equal(kids.source[:, :2], [[0, 1]] * 3)
+    np.testing.assert_array_equal(kids.source[:, -2:], -2)
+    assert set(np.unique(kids.source[:, 2:-2])) <= {-1, 0, 1}
+    assert (kids.prior_logits[:, :2].max(1) >= kids.prior_logits[:, 2:].max(1)).all()
+    with pytest.raises(ValueError, match="latents"):
+        from emts.search import emts_root
+
+        emts_root.root_children(np.zeros((1, 4, 3)), np.zeros((1, 2, 4, 3)), params, np.random.default_rng(0))
+
+
 def test_a_stopped_car_gets_no_braking_primitives():
     """Below ``primitive_stop_speed`` the braking primitives (hard brake, brake) are copies of
     "hold" and are left out; a moving car keeps all four; the search never visits a left-out child."""

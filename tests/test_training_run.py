@@ -53,6 +53,20 @@ def test_emts_learns_the_toy_task(tmp_path):
         assert np.mean([float(e["route_completion"]) for e in mine]) == pytest.approx(ev["completion_rate"], rel=1e-4)
 
 
+def test_expert_children_keep_the_toy_task_solved_with_a_policy_std_floor(tmp_path):
+    """The experts' latents as root children solve the toy task untrained (they are its good
+    skills, up to each expert's offset), and learning keeps it solved when f's spread has a
+    floor: without one (log_std_min -5) f fits the exact latents with a vanishing spread within a
+    few dozen updates, its density then swamps the experts' in P_adj, and success fell from 1.0 to
+    about 0.2 (docs/journal/2026-12-17-expert-children.md)."""
+    from emts.training.trainer import train
+
+    res = train(toy_config(env_steps=8000, experts={"expert_children": True}, network={"log_std_min": -1.5}),
+                tmp_path / "run")
+    assert len(res.evals) >= 3 and res.evals[-1]["env_steps"] >= 8000
+    assert min(e["success_rate"] for e in res.evals) >= 0.9, res.evals
+
+
 @pytest.mark.parametrize("fraction", [0.0, 0.5])
 def test_speed_input_action_embedding_and_random_children_end_to_end(tmp_path, fraction):
     """A toy run with a speed-aware, action-embedded network: the replay stores each decision's

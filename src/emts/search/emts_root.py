@@ -3,7 +3,9 @@
 Shapes: B roots, K children, N experts, M primitives, d latent width.
 
 1. children (:func:`root_children`): K draws from ``beta = alpha mean_n pi_n + (1 - alpha) f``
-   (``emts_root_sampling_mixture``); optionally the last M slots are straight speed-profile
+   (``emts_root_sampling_mixture``); optionally the first N slots are the experts' latents
+   themselves (their intentions; draws around them miss the skill an encoder drives alone),
+   and optionally the last M slots are straight speed-profile
    primitives (hard brake, hold, brake, accelerate), which neither the experts nor f propose,
    and below ``primitive_stop_speed`` the braking ones are invalid (a stopped car's brakes are
    copies of "hold");
@@ -34,6 +36,7 @@ from emts.search.priors import (
 # target mean throttle of each primitive in the order they fill the last slots: hard brake, hold, brake, accelerate
 TARGET_THROTTLES = (-0.8, 0.0, -0.4, 0.5)
 PRIMITIVE_SOURCE = -2  # ``source`` of a primitive child (-1 = network sample, n >= 0 = expert n)
+LATENT_CLIP = 1.0 - 1e-6  # an expert latent as a child stays inside the box, where atanh is finite
 
 
 class RootParams(NamedTuple):
@@ -43,8 +46,9 @@ class RootParams(NamedTuple):
     gamma: float = 0.0  # prior boost weight of max_n pi_n
     prior_correction: str = "none"  # "none" (paper eq. 4) | "sampled_muzero"
     normalize_terms: bool = False
-    expert_weights: tuple[float, ...] = ()  # m_n of p_ME (empty = uniform)
+    expert_weights: tuple[float, ...] = ()  # m_n of p_ME and of the max in P_adj (empty = uniform)
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
+    expert_children: bool = False  # the first N root children are the N experts' latents
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
     primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
@@ -56,25 +60,35 @@ class RootParams(NamedTuple):
         e = experts
         return cls(alpha=e.alpha.value(env_steps), gamma=e.gamma.value(env_steps), prior_correction=e.prior_correction,
                    normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
-                   density_space=e.density_space, primitive_children=e.primitive_children,
+                   density_space=e.density_space, expert_children=e.expert_children,
+                   primitive_children=e.primitive_children,
                    primitive_prior_share=e.primitive_prior_share, primitive_throttles=tuple(e.primitive_throttles),
                    primitive_stop_speed=e.primitive_stop_speed)
 
 
 def root_children(network_samples: np.ndarray, expert_samples: np.ndarray, params: RootParams,
-                  rng: np.random.Generator, primitives: np.ndarray | None = None, speeds: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                  rng: np.random.Generator, primitives: np.ndarray | None = None, speeds: np.ndarray | None = None,
+                  expert_latents: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The K children of B roots.
 
     ``network_samples [B, K, d]`` from f, ``expert_samples [B, N, K, d]`` from each expert,
     ``primitives [B, M', d]`` (the primitive table's latents at each root's speed, M' >= M),
-    ``speeds [B]`` m/s. Returns ``(z [B, K, d] float32, source [B, K] int, valid [B, K] | None)``.
+    ``speeds [B]`` m/s, ``expert_latents [B, N, d]`` (the experts' intentions; needed with
+    ``params.expert_children``). Returns ``(z [B, K, d] float32, source [B, K] int, valid [B, K] | None)``.
     """
     z, source = emts_root_sampling_mixture(network_samples, expert_samples, params.alpha, rng)
     z = np.ascontiguousarray(z, dtype=np.float32)
     k = z.shape[1]
+    n = 0
+    if params.expert_children:
+        if expert_latents is None:
+            raise ValueError("expert_children needs the experts' latents")
+        n = min(int(expert_latents.shape[1]), k)
+        z[:, :n] = np.clip(expert_latents[:, :n], -LATENT_CLIP, LATENT_CLIP)
+        source = source.copy()
+        source[:, :n] = np.arange(n)
     valid = None
-    m = min(int(params.primitive_children), k, 0 if primitives is None else primitives.shape[1])
+    m = min(int(params.primitive_children), k - n, 0 if primitives is None else primitives.shape[1])
     if m > 0:
         z[:, k - m:] = primitives[:, :m]
         source = source.copy()
@@ -126,7 +140,8 @@ def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -
     of Sampled MuZero; ``alpha = gamma`` with one expert gives uniform too (sampling already
     follows P_adj). ``prior_correction="none"`` passes ``log P_adj`` as is.
     """
-    log_adj = emts_root_prior(log_f, log_experts, params.gamma, normalize_terms=params.normalize_terms)
+    weights = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
+    log_adj = emts_root_prior(log_f, log_experts, params.gamma, normalize_terms=params.normalize_terms, weights=weights)
     if params.prior_correction == "none":
         return log_adj
     log_beta = emts_root_sampling_log_density(log_f, log_experts, params.alpha)

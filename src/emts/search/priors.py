@@ -98,7 +98,8 @@ def sampled_muzero_prior(log_pi: np.ndarray, log_beta: np.ndarray, sample_ids: n
     return _log_normalize(logits, valid), valid
 
 
-def emts_root_prior(log_f: np.ndarray, log_experts: np.ndarray, gamma: float, normalize_terms: bool = False) -> np.ndarray:
+def emts_root_prior(log_f: np.ndarray, log_experts: np.ndarray, gamma: float, normalize_terms: bool = False,
+                    weights: np.ndarray | None = None) -> np.ndarray:
     """EMTS root prior ``P_adj = gamma * max_n pi_n(z|o) + (1 - gamma) * f(z|s)``, as log.
 
     ``log_f [B, K]``: log of the network's prior at each root child (the raw log density
@@ -107,6 +108,9 @@ def emts_root_prior(log_f: np.ndarray, log_experts: np.ndarray, gamma: float, no
     probability space (logaddexp). ``normalize_terms=True`` first normalises each of the
     two terms over the K children, so gamma is a true mixing weight even when the expert
     densities are on another scale (the paper's formula mixes raw densities: False).
+    ``weights [N]`` (m_n of p_ME): the max is over ``(m_n / max_n m_n) pi_n``, so uniform
+    weights give the paper's max and a poorly driving expert does not lead the prior merely
+    because its spread is small (a narrow density peaks high).
     Returns ``log P_adj [B, K]`` (unnormalised; pass it as ``RootOutput.prior_logits``).
     """
     if not 0.0 <= gamma <= 1.0:
@@ -115,6 +119,12 @@ def emts_root_prior(log_f: np.ndarray, log_experts: np.ndarray, gamma: float, no
     log_e = np.asarray(log_experts, dtype=np.float64)
     if log_e.ndim != 3 or log_e.shape[0] != log_f.shape[0] or log_e.shape[2] != log_f.shape[1]:
         raise ValueError(f"log_experts must be [B, N, K] for log_f {log_f.shape}, got {log_e.shape}")
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (log_e.shape[1],) or (w < 0).any() or w.max() <= 0:
+            raise ValueError(f"weights must be [N] = [{log_e.shape[1]}] non-negative, not all 0, got {w}")
+        with np.errstate(divide="ignore"):
+            log_e = log_e + np.log(w / w.max())[None, :, None]
     log_max = log_e.max(axis=1)
     if normalize_terms:
         log_f = _log_normalize(log_f, None)

@@ -138,15 +138,16 @@ class LatentSkillAdapter(_ContinuousAdapter):
         return dataclasses.replace(base, action_kind="continuous", action_dim=self.action_width, squash=True)
 
     def root_children(self, net, out, obs, k, gen, rng, params):
-        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``, optionally M primitives in the
-        last slots, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
+        """K samples from ``alpha mean_n pi_n + (1 - alpha) f``, optionally the N experts' latents
+        in the first slots and M primitives in the last, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
         here the network and the experts draw the samples and give the densities)."""
         speeds = obs.speed  # [B] m/s
         latents = self.experts.latents(obs.image, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
         exp_z = self.experts.sample(latents, k, gen)  # [B, N, K, d]
         prims = self.primitives(params.primitive_throttles).latents(speeds.numpy()) if params.primitive_children else None
-        z, source, valid = emts_root.root_children(net_z.numpy(), exp_z.numpy(), params, rng, prims, speeds.numpy())
+        z, source, valid = emts_root.root_children(net_z.numpy(), exp_z.numpy(), params, rng, prims, speeds.numpy(),
+                                                  latents.numpy())
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]

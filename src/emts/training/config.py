@@ -100,6 +100,9 @@ class ExpertConfig:
         "space of the densities in P_adj, beta and p_ME: pre_squash = of atanh(z) (peaks at the expert's latent); "
         "latent = on the box (a wide squashed density peaks at the box edges)",
         choices=("pre_squash", "latent"))
+    expert_children: bool = param(False, "the first N root children are the N experts' latents themselves (the "
+                                  "authors' code), the other K - N are drawn from beta: the draws around an expert's "
+                                  "latent miss the skill its encoder drives alone")
     primitive_children: int = param(0, "the last M root children are straight speed profiles at the current speed "
                                     "(hard brake, hold, brake, accelerate, in that order; M <= 4): in the shipped "
                                     "skill space the experts and f never propose braking",
@@ -116,7 +119,8 @@ class ExpertConfig:
                                         low=0.0, high=30.0)
     normalize_prior_terms: bool = param(False, "normalise max_n pi_n and f over the K children before mixing with gamma "
                                         "(the paper mixes raw densities)")
-    weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME (empty = uniform 1/N)", default_factory=tuple)
+    weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME, and of the max over experts in P_adj (there "
+                                       "scaled so the largest is 1); empty = uniform", default_factory=tuple)
     aux_loss_weight: float = param(0.0, "weight of MSE(tanh(component mean m), expert latent m) (authors' fork: 5.0; paper: none)", low=0.0)
 
 
@@ -295,7 +299,6 @@ class TrainConfig:
 # Options that lost and were removed, with the only value a run may have used them at: a run
 # directory written before their removal still resumes and evaluates when it kept that value.
 RETIRED_OPTIONS: dict[tuple[str, str], object] = {
-    ("experts", "expert_children"): False,
     ("targets", "bootstrap"): "search",
     ("targets", "refresh_every_decisions"): None,  # any value: it only mattered with bootstrap=network
 }
