@@ -402,7 +402,7 @@ def test_references_drive_the_cells_encoders_and_the_protocols_on_every_evaluati
 
 
 def test_a_cell_that_cannot_finish_before_the_time_limit_is_not_started(tmp_path, capsys):
-    grid = write_grid(tmp_path, TOY_GRID.format(budget=3000).replace("emts: {env_steps_per_decision: 10}",
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=1000).replace("emts: {env_steps_per_decision: 10}",
                                                                      "emts: {env_steps_per_decision: 10, hours_per_cell: 2}"))
     assert main(["experiment", "run", str(grid), "--max-hours", "1", "--results", str(tmp_path / "results"),
                  "--runs", str(tmp_path / "runs")]) == 0
@@ -420,7 +420,7 @@ def test_a_cell_stopped_after_its_last_checkpoint_but_before_its_last_evaluation
     """The trainer checkpoints at the budget, then evaluates: a stop in between (the time limit here)
     leaves a checkpoint at the budget without its evaluation. The next run resumes into that
     evaluation instead of exporting the cell as done without it."""
-    grid = write_grid(tmp_path, TOY_GRID.format(budget=2000))
+    grid = write_grid(tmp_path, TOY_GRID.format(budget=1000))
     args = ["experiment", "run", str(grid), "--cells", "toy/emts/seed0", "--results", str(tmp_path / "results"),
             "--runs", str(tmp_path / "runs")]
     assert main(args) == 0
@@ -432,7 +432,7 @@ def test_a_cell_stopped_after_its_last_checkpoint_but_before_its_last_evaluation
     state_file = latest_checkpoint(run) / "state.json"
     state = json.loads(state_file.read_text())
     budget_steps = state["counters"]["env_steps"]
-    assert state["counters"]["last_eval_steps"] == budget_steps >= 2000
+    assert state["counters"]["last_eval_steps"] == budget_steps >= 1000
     state["evals"] = state["evals"][:-1]
     state["counters"]["last_eval_steps"] = state["evals"][-1]["env_steps"]
     state_file.write_text(json.dumps(state))

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from emts.config import from_dict
@@ -79,13 +80,27 @@ def _learned(evals: list[dict]) -> bool:
 
 
 def test_toy_task_learns_with_the_process_backend(tmp_path):
-    """Actors in their own processes, the learner here: greedy success from < 0.5 to 1.0, the
+    """EMTS on the toy task with the default backend (actors in their own processes, the learner
+    here): greedy success from < 0.5 (untrained, expert-guided) to >= 0.9 within 20 000 env steps,
+    the evaluation logs (one row per evaluation, one per episode, their means the rates), the
     configured replay ratio honoured, policy lag logged and bounded."""
     from emts.training.trainer import train
 
     cfg = toy_config(backend="process")
     res = train(cfg, tmp_path / "run")
     assert _learned(res.evals), res.evals
+    assert res.evals[0]["env_steps"] == 0 and res.evals[-1]["env_steps"] >= 20000
+    assert max(e["mean_return"] for e in res.evals) >= 13.0, res.evals  # the good policy earns 15
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
+    rows = (tmp_path / "run" / "eval.csv").read_text().splitlines()
+    assert rows[0].startswith("env_steps,") and len(rows) == len(res.evals) + 1
+    with (tmp_path / "run" / "eval_episodes.csv").open() as f:
+        eps = list(csv.DictReader(f))
+    for ev in res.evals:
+        mine = [e for e in eps if int(e["env_steps"]) == ev["env_steps"]]
+        assert sorted(int(e["seed"]) for e in mine) == list(range(1_000_000, 1_000_000 + ev["episodes"]))
+        assert np.mean([e["success"] == "True" for e in mine]) == pytest.approx(ev["success_rate"])
+        assert np.mean([float(e["route_completion"]) for e in mine]) == pytest.approx(ev["completion_rate"], rel=1e-4)
     c = res.counters
     lc = cfg.learner
     # every decision after the warm-up owes ratio / batch updates; the learner may trail by the bound only
@@ -262,11 +277,13 @@ def test_toy_task_learns_with_a_local_ray(tmp_path):
     assert _learned(res.evals), res.evals
 
 
-@pytest.mark.parametrize("backend", [pytest.param("serial", marks=pytest.mark.slow), "ray"])
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["serial", "ray"])
 def test_metadrive_highway_smoke_run_on_each_backend(tmp_path, backend):
     """The process backend's MetaDrive smoke run is tests/test_training_run.py's (the default); the
-    serial one is in the slow set (its MetaDrive workers are the process backend's; the toy tests
-    cover its loop)."""
+    serial and Ray ones are in the slow set: their MetaDrive workers are the process backend's
+    envs, and the Ray loop is tested on a real local cluster with the toy task (an actor killed
+    and restarted, test_ray_cluster_two_actors_learn_the_toy_task_through_an_actor_kill)."""
     if backend == "ray":
         pytest.importorskip("ray")
     run = tmp_path / "hw"

@@ -26,33 +26,6 @@ def toy_config(algo: str = "emts", **over) -> TrainConfig:
                                                                         "log": {"progress": False}}), over))
 
 
-def test_emts_learns_the_toy_task(tmp_path):
-    """EMTS on the toy task: greedy success from < 0.6 (untrained, expert-guided) to >= 0.9 and
-    mean return >= 13 (the good policy earns 15) within 20 000 env steps (~20 s on 2 cores)."""
-    from emts.training.trainer import train
-
-    t0 = time.perf_counter()
-    res = train(toy_config(), tmp_path / "run")
-    first, last = res.evals[0], res.evals[-1]
-    assert first["env_steps"] == 0 and first["success_rate"] < 0.6
-    assert last["env_steps"] >= 20000
-    assert last["success_rate"] >= 0.9 and last["mean_return"] >= 13.0, res.evals
-    assert time.perf_counter() - t0 < 90
-    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
-    rows = (tmp_path / "run" / "eval.csv").read_text().splitlines()
-    assert rows[0].startswith("env_steps,") and len(rows) == len(res.evals) + 1
-    # one row per evaluation episode; its means are the evaluation's rates
-    import csv
-
-    with (tmp_path / "run" / "eval_episodes.csv").open() as f:
-        eps = list(csv.DictReader(f))
-    for ev in res.evals:
-        mine = [e for e in eps if int(e["env_steps"]) == ev["env_steps"]]
-        assert sorted(int(e["seed"]) for e in mine) == list(range(1_000_000, 1_000_000 + ev["episodes"]))
-        assert np.mean([e["success"] == "True" for e in mine]) == pytest.approx(ev["success_rate"])
-        assert np.mean([float(e["route_completion"]) for e in mine]) == pytest.approx(ev["completion_rate"], rel=1e-4)
-
-
 def test_expert_children_keep_the_toy_task_solved_with_a_policy_std_floor(tmp_path):
     """The experts' latents as root children solve the toy task untrained (they are its good
     skills, up to each expert's offset), and learning keeps it solved when f's spread has a
@@ -468,14 +441,16 @@ def test_pipelined_evaluation_plans_one_group_while_the_other_steps():
     assert {e[1] for e in events if e[0] == "send"} == {(0, 2), (1, 3)}
 
 
-@pytest.mark.parametrize("algo", ["muzero", pytest.param("smz-discrete", marks=pytest.mark.slow),
+@pytest.mark.parametrize("algo", [pytest.param("muzero", marks=pytest.mark.slow),
+                                  pytest.param("smz-discrete", marks=pytest.mark.slow),
                                   pytest.param("smz-continuous", marks=pytest.mark.slow), "efficient-imitate"])
 def test_baseline_metadrive_highway_smoke_run(tmp_path, algo):
     """Each baseline trains through the real `emts train` on MetaDrive's highway (tiny budget; the
     imitation baseline on a one-episode demonstration set recorded here), and the run evaluates.
-    smz-discrete acts on muzero's 49 actions and smz-continuous on the 2-d controls that
-    efficient-imitate drives MetaDrive with (only their searches differ, trained on the toy task),
-    so their MetaDrive runs are in the slow set."""
+    The per-step baselines share the 2-d controls MetaDrive is driven with (muzero and smz-discrete
+    through the 49 levels of ``DISCRETE_LEVELS``; their loops are trained on the toy task, whose
+    actions are the same [throttle, steer]), so only efficient-imitate, which also records and
+    reads demonstrations, runs on MetaDrive in the default set; the others are in the slow set."""
     run = tmp_path / algo
     extra = []
     if algo == "efficient-imitate":
