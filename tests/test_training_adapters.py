@@ -290,6 +290,29 @@ def test_expert_children_are_the_intentions_in_the_first_slots_with_primitives_l
         emts_root.root_children(np.zeros((1, 4, 3)), np.zeros((1, 2, 4, 3)), params, np.random.default_rng(0))
 
 
+@pytest.mark.parametrize("space", ["latent", "pre_squash"])
+def test_equal_peaks_give_each_intention_its_weight_whatever_its_spread(space):
+    """The experts' spreads differ (0.2 and 0.3): with raw densities the narrower expert's
+    latent has the larger prior; with ``equal_peaks`` each expert's density is divided by its
+    peak, so at gamma = 1 an expert child's prior is its weight m_n / max m (the other expert's
+    term is far smaller there: the latents are 1.1 apart)."""
+    adapter, net, experts, params = _emts(alpha=0.5, gamma=1.0)
+    params = params._replace(expert_children=True, density_space=space)
+    obs, speeds = torch.zeros(2, 1, 8, 8, dtype=torch.uint8), torch.tensor([3.0, 8.0])
+
+    def prior(p):
+        with torch.inference_mode():
+            return adapter.root_children(net, net.initial_inference(obs), Observation(obs, speeds), 8,
+                                         torch.Generator().manual_seed(0), np.random.default_rng(0), p).prior_logits
+
+    raw = prior(params)
+    assert (raw[:, 0] > raw[:, 1] + 0.5).all()  # log(0.3 / 0.2) * 3 dims ~ 1.2 in favour of the narrower expert
+    np.testing.assert_allclose(prior(params._replace(equal_peaks=True))[:, :2], 0.0, atol=1e-9)
+    weighted = prior(params._replace(equal_peaks=True, expert_weights=(0.25, 1.0)))
+    np.testing.assert_allclose(weighted[:, :2], [[math.log(0.25), 0.0]] * 2, atol=1e-9)
+    assert (weighted[:, 2:] <= 1e-9).all()  # no draw beats the peak
+
+
 def test_a_stopped_car_gets_no_braking_primitives():
     """Below ``primitive_stop_speed`` the braking primitives (hard brake, brake) are copies of
     "hold" and are left out; a moving car keeps all four; the search never visits a left-out child."""

@@ -10,7 +10,8 @@ Shapes: B roots, K children, N experts, M primitives, d latent width.
    and below ``primitive_stop_speed`` the braking ones are invalid (a stopped car's brakes are
    copies of "hold");
 2. prior (:func:`root_prior_logits`): ``P_adj = gamma max_n pi_n + (1 - gamma) f`` (paper eq. 4;
-   :func:`root_prior`) with every density taken in ``density_space``, then, if
+   :func:`root_prior`) with every density taken in ``density_space``, the experts optionally
+   weighted and each divided by its own peak inside the max (``equal_peaks``), then, if
    ``primitive_prior_share > 0``, that share of the prior mass reserved for the primitives
    (:func:`reserve_prior_mass`).
 
@@ -49,6 +50,7 @@ class RootParams(NamedTuple):
     expert_weights: tuple[float, ...] = ()  # m_n of p_ME and of the max in P_adj (empty = uniform)
     density_space: str = "pre_squash"  # "pre_squash" (u = atanh z) | "latent" (the box) for P_adj, beta and p_ME
     expert_children: bool = False  # the first N root children are the N experts' latents
+    equal_peaks: bool = False  # in the max of P_adj each expert's density is divided by its own peak
     primitive_children: int = 0  # the last M root children are straight speed-profile primitives
     primitive_prior_share: float = 0.0  # > 0: the M primitives share this much root prior mass equally
     primitive_throttles: tuple[float, ...] = TARGET_THROTTLES  # target mean throttle of each primitive
@@ -60,7 +62,7 @@ class RootParams(NamedTuple):
         e = experts
         return cls(alpha=e.alpha.value(env_steps), gamma=e.gamma.value(env_steps), prior_correction=e.prior_correction,
                    normalize_terms=e.normalize_prior_terms, expert_weights=tuple(e.weights),
-                   density_space=e.density_space, expert_children=e.expert_children,
+                   density_space=e.density_space, expert_children=e.expert_children, equal_peaks=e.equal_peaks,
                    primitive_children=e.primitive_children,
                    primitive_prior_share=e.primitive_prior_share, primitive_throttles=tuple(e.primitive_throttles),
                    primitive_stop_speed=e.primitive_stop_speed)
@@ -103,10 +105,13 @@ def root_children(network_samples: np.ndarray, expert_samples: np.ndarray, param
 
 
 def root_prior_logits(log_f: np.ndarray, log_experts: np.ndarray, source: np.ndarray, params: RootParams,
-                      log_jacobian: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      log_jacobian: np.ndarray | None = None, log_peaks: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Prior logits [B, K] of the root children and the expert log densities it used [B, N, K].
 
     ``log_f [B, K]``, ``log_experts [B, N, K]``: densities on the latent box at the children;
+    ``log_peaks [B, N]``: each expert's log density at its own latent, in ``density_space``
+    (needed with ``params.equal_peaks``);
     ``log_jacobian [B, K]`` = ``sum_d log(1 - z_d^2)``, added to every density when
     ``density_space = "pre_squash"`` (densities of ``u = atanh z``). Why: a tanh-squashed
     density on the box peaks at the box edges once its pre-squash spread exceeds 1/sqrt(2)
@@ -121,13 +126,19 @@ def root_prior_logits(log_f: np.ndarray, log_experts: np.ndarray, source: np.nda
             raise ValueError("density_space='pre_squash' needs the children's log_jacobian")
         log_f = log_f + log_jacobian
         log_e = log_e + log_jacobian[:, None, :]
-    logits = root_prior(log_f, log_e, params)
+    log_max_terms = log_e
+    if params.equal_peaks:
+        if log_peaks is None:
+            raise ValueError("equal_peaks needs the experts' log densities at their own latents")
+        log_max_terms = log_e - np.asarray(log_peaks, dtype=np.float64)[:, :, None]
+    logits = root_prior(log_f, log_e, params, log_max_terms)
     if params.primitive_children and params.primitive_prior_share > 0.0:
         logits = reserve_prior_mass(logits, source == PRIMITIVE_SOURCE, params.primitive_prior_share)
     return logits, log_e
 
 
-def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -> np.ndarray:
+def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams,
+               log_max_terms: np.ndarray | None = None) -> np.ndarray:
     """EMTS root prior logits [B, K] over K children drawn from the root sampling mixture beta.
 
     ``log P_adj = log(gamma max_n pi_n + (1 - gamma) f)`` (paper eq. 4). With
@@ -138,10 +149,12 @@ def root_prior(log_f: np.ndarray, log_experts: np.ndarray, params: RootParams) -
     density twice (roughly ``beta * P_adj``); the correction makes the prior mass of a region
     approximate ``P_adj`` itself. Special cases: ``alpha = gamma = 0`` gives the uniform prior
     of Sampled MuZero; ``alpha = gamma`` with one expert gives uniform too (sampling already
-    follows P_adj). ``prior_correction="none"`` passes ``log P_adj`` as is.
+    follows P_adj). ``prior_correction="none"`` passes ``log P_adj`` as is. ``log_max_terms
+    [B, N, K]`` (default ``log_experts``) are the experts' terms of the max in ``P_adj``.
     """
     weights = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
-    log_adj = emts_root_prior(log_f, log_experts, params.gamma, normalize_terms=params.normalize_terms, weights=weights)
+    terms = log_experts if log_max_terms is None else log_max_terms
+    log_adj = emts_root_prior(log_f, terms, params.gamma, normalize_terms=params.normalize_terms, weights=weights)
     if params.prior_correction == "none":
         return log_adj
     log_beta = emts_root_sampling_log_density(log_f, log_experts, params.alpha)

@@ -151,8 +151,15 @@ class LatentSkillAdapter(_ContinuousAdapter):
         zt = torch.from_numpy(z)
         log_f = net.policy_log_prob(out.policy, zt).double().numpy()  # [B, K]
         log_e = self.experts.log_density(zt, latents).double().numpy()  # [B, N, K]
-        log_jac = tanh_log_det(safe_atanh(zt.double())).numpy() if params.density_space == "pre_squash" else None
-        logits, log_e = emts_root.root_prior_logits(log_f, log_e, source, params, log_jac)
+        pre_squash = params.density_space == "pre_squash"
+        log_jac = tanh_log_det(safe_atanh(zt.double())).numpy() if pre_squash else None
+        log_peaks = None
+        if params.equal_peaks:  # each expert's density at its own latent: [B, N]
+            mu = latents.clamp(-emts_root.LATENT_CLIP, emts_root.LATENT_CLIP)
+            log_peaks = torch.diagonal(self.experts.log_density(mu, latents), dim1=1, dim2=2).double().numpy()
+            if pre_squash:
+                log_peaks = log_peaks + tanh_log_det(safe_atanh(mu.double())).numpy()
+        logits, log_e = emts_root.root_prior_logits(log_f, log_e, source, params, log_jac, log_peaks)
         w = np.asarray(params.expert_weights, dtype=np.float64) if params.expert_weights else None
         log_p_me = fused_expert_log_density(log_e, w).astype(np.float32)
         return RootChildren(z, logits, valid, log_p_me, latents.numpy().astype(np.float32), source)

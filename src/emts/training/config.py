@@ -121,6 +121,10 @@ class ExpertConfig:
                                         "(the paper mixes raw densities)")
     weights: tuple[float, ...] = param(None, "expert weights m_n of p_ME, and of the max over experts in P_adj (there "
                                        "scaled so the largest is 1); empty = uniform", default_factory=tuple)
+    equal_peaks: bool = param(False, "in the max over experts of P_adj, divide each expert's density by its own peak "
+                              "(its value at the expert's latent), so each intention gets the same boost times its "
+                              "weight; else the expert with the narrowest spread leads the prior wherever it peaks "
+                              "(pair with normalize_prior_terms: the divided terms are at most 1)")
     aux_loss_weight: float = param(0.0, "weight of MSE(tanh(component mean m), expert latent m) (authors' fork: 5.0; paper: none)", low=0.0)
 
 
