@@ -178,6 +178,11 @@ BAD = {
                                      "unknown expert 'pilot'"),
     "demonstrations without episodes": ("algorithms: {efficient-imitate: {demonstrations: {expert: expert-normal}}}",
                                         "{expert: NAME, episodes: N}"),
+    "scenario settings for a scenario not in the grid": (
+        "algorithms: {emts: {scenario_settings: {highway: {experts: {weights: [1, 2, 3]}}}}}",
+        "scenario_settings names 'highway', which is not one of the grid's scenarios"),
+    "unknown training key in scenario settings": (
+        "algorithms: {emts: {scenario_settings: {toy: {experts: {weight: [1]}}}}}", "experts.weight"),
     "held-equal key set again": ("held_equal: {search: {num_simulations: 50}}\n"
                                  "algorithms: {emts: {settings: {search: {num_simulations: 10}}}}",
                                  "sets 'search.num_simulations', which is held equal"),
@@ -263,6 +268,23 @@ def test_cells_pattern_and_held_equal_learner_compute(tmp_path, capsys):
     assert by_algo["muzero"] == {"replay_ratio": pytest.approx(1.6), "min_replay_decisions": 2560}
     assert main(["experiment", "status", str(tmp_path / "grid.yaml"), "--cells", "highway/*"]) == 2
     assert "--cells 'highway/*' matches no cell" in capsys.readouterr().err
+
+
+def test_scenario_settings_override_the_algorithm_settings_in_that_scenario_only(tmp_path):
+    from emts.experiments.grid import load_grid
+
+    grid = load_grid(write_grid(tmp_path, """        env_steps: 1000
+        scenarios: [highway, roundabout]
+        algorithms:
+          emts:
+            settings: {experts: {expert_children: true, weights: [1, 1, 1]}}
+            scenario_settings: {roundabout: {experts: {weights: [0.2, 0.3, 0.2]}}}
+          muzero: {}
+        """), check_configs=False)
+    experts = {c.id: c.train_dict().get("experts") for c in grid.cells()}
+    assert experts == {"highway/emts/seed0": {"expert_children": True, "weights": [1, 1, 1]},
+                       "roundabout/emts/seed0": {"expert_children": True, "weights": [0.2, 0.3, 0.2]},
+                       "highway/muzero/seed0": None, "roundabout/muzero/seed0": None}
 
 
 def test_paper_grid():

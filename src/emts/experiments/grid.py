@@ -45,7 +45,7 @@ from emts.training.names import ALGOS, TRAIN_SCENARIOS
 
 GRID_KEYS = ("name", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
              "held_equal", "algorithms", "final_evaluations")
-ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "demonstrations", "settings")
+ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "demonstrations", "settings", "scenario_settings")
 # TrainConfig keys the grid itself sets for every cell
 GRID_OWNED = {"algo": "the cell", "scenario": "the cell", "seed": "the cell (seeds)", "env_steps": "env_steps",
               "learner.replay_ratio": "updates_per_env_step", "learner.min_replay_decisions": "learning_starts_env_steps"}
@@ -78,6 +78,8 @@ class AlgorithmEntry:
     settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     hours_per_cell: float | None = None  # measured sizing: a cell is not started with less time left
     demonstrations: tuple[str, int] | None = None  # (expert, episodes) the runner records before training, if none exist
+    # per scenario, settings over ``settings`` (facts of that scenario, e.g. how well each expert drives there)
+    scenario_settings: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -127,7 +129,7 @@ class Grid:
     def _cell(self, entry: AlgorithmEntry, scenario: str, seed: int) -> Cell:
         from emts.training.presets import merge
 
-        data = merge(thaw(self.held_equal), thaw(entry.settings))
+        data = merge(merge(thaw(self.held_equal), thaw(entry.settings)), thaw(entry.scenario_settings.get(scenario, {})))
         spd = entry.env_steps_per_decision
         batch = int(data.get("learner", {}).get("batch_size", _default_batch_size()))
         data.setdefault("learner", {})
@@ -248,6 +250,21 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
         clash = sorted(keys & held_keys)
         if clash:
             raise UserError(f"{where} sets {clash[0]!r}, which is held equal (held_equal); set it in one place")
+        per_scenario = spec.get("scenario_settings") or {}
+        if not isinstance(per_scenario, dict):
+            raise UserError(f"{where}: key 'scenario_settings' must map scenarios to TrainConfig sections")
+        for scen, over in per_scenario.items():
+            if scen not in scenarios:
+                raise UserError(f"{where}: scenario_settings names {scen!r}, which is not one of the grid's scenarios "
+                                f"({', '.join(scenarios)})")
+            if not isinstance(over, dict):
+                raise UserError(f"{where}: scenario_settings.{scen} must be a mapping of TrainConfig sections")
+            over_keys = set(leaf_keys(over))
+            _check_owned(f"{where} scenario_settings.{scen}", over_keys)
+            clash = sorted(over_keys & held_keys)
+            if clash:
+                raise UserError(f"{where} scenario_settings.{scen} sets {clash[0]!r}, which is held equal (held_equal); "
+                                "set it in one place")
         spd = _number(f"{where}: key 'env_steps_per_decision'", spec.get("env_steps_per_decision", 1), integer=True,
                       low=1)
         hours = spec.get("hours_per_cell")
@@ -255,7 +272,7 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
             hours = float(_number(f"{where}: key 'hours_per_cell'", hours, integer=False, low=0))
         entries.append(AlgorithmEntry(algo, _int_list(f"{where}: key 'seeds'", spec["seeds"]) if "seeds" in spec
                                       else seeds, spd, _frozen(settings), hours,
-                                      _demonstrations(where, spec.get("demonstrations"))))
+                                      _demonstrations(where, spec.get("demonstrations")), _frozen(per_scenario)))
     finals = data.get("final_evaluations") or {}
     if not isinstance(finals, dict) or any(not isinstance(k, str) or not k.replace("_", "").replace("-", "").isalnum()
                                            or not isinstance(v, dict) for k, v in finals.items()):
