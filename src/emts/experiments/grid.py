@@ -242,14 +242,7 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
         if not isinstance(spec, dict):
             raise UserError(f"{where}: expected a mapping with keys {', '.join(ALGORITHM_KEYS)}")
         _check_keys(where, spec, ALGORITHM_KEYS)
-        settings = spec.get("settings") or {}
-        if not isinstance(settings, dict):
-            raise UserError(f"{where}: key 'settings' must be a mapping of TrainConfig sections")
-        keys = set(leaf_keys(settings))
-        _check_owned(f"{where} settings", keys)
-        clash = sorted(keys & held_keys)
-        if clash:
-            raise UserError(f"{where} sets {clash[0]!r}, which is held equal (held_equal); set it in one place")
+        settings = _settings(f"{where} settings", spec.get("settings"), held_keys)
         per_scenario = spec.get("scenario_settings") or {}
         if not isinstance(per_scenario, dict):
             raise UserError(f"{where}: key 'scenario_settings' must map scenarios to TrainConfig sections")
@@ -257,14 +250,7 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
             if scen not in scenarios:
                 raise UserError(f"{where}: scenario_settings names {scen!r}, which is not one of the grid's scenarios "
                                 f"({', '.join(scenarios)})")
-            if not isinstance(over, dict):
-                raise UserError(f"{where}: scenario_settings.{scen} must be a mapping of TrainConfig sections")
-            over_keys = set(leaf_keys(over))
-            _check_owned(f"{where} scenario_settings.{scen}", over_keys)
-            clash = sorted(over_keys & held_keys)
-            if clash:
-                raise UserError(f"{where} scenario_settings.{scen} sets {clash[0]!r}, which is held equal (held_equal); "
-                                "set it in one place")
+            _settings(f"{where} scenario_settings.{scen}", over, held_keys)
         spd = _number(f"{where}: key 'env_steps_per_decision'", spec.get("env_steps_per_decision", 1), integer=True,
                       low=1)
         hours = spec.get("hours_per_cell")
@@ -302,6 +288,20 @@ def final_env(grid: Grid, cell: Cell, name: str, cfg=None):
         return from_dict(EnvConfig, merge(to_dict(build.env_config(cfg)), thaw(grid.final_evaluations[name])), "env.")
     except UserError as exc:
         raise UserError(f"grid {grid.name}, final evaluation {name}: {exc}") from None
+
+
+def _settings(where: str, value: Any, held_keys: set[str]) -> dict:
+    """An algorithm's TrainConfig overrides (``settings`` or one scenario's ``scenario_settings``):
+    a mapping of sections, no grid-owned key, no held-equal key set again."""
+    value = value or {}
+    if not isinstance(value, dict):
+        raise UserError(f"{where}: expected a mapping of TrainConfig sections")
+    keys = set(leaf_keys(value))
+    _check_owned(where, keys)
+    clash = sorted(keys & held_keys)
+    if clash:
+        raise UserError(f"{where} sets {clash[0]!r}, which is held equal (held_equal); set it in one place")
+    return value
 
 
 def _check_owned(where: str, keys: set[str]) -> None:
