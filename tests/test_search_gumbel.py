@@ -36,6 +36,30 @@ def test_halving_keeps_the_better_half_and_picks_the_best():
     np.testing.assert_allclose(out.improved_policy[0], np.exp(z) / np.exp(z).sum())
 
 
+def test_value_scale_weighs_q_against_the_prior():
+    """sigma(q) scales with value_scale: at 0 the prior alone picks and is the improved policy; at a
+    tenth of mctx's 0.1 a strong prior outweighs the Q the halving found; at 0.1 Q wins."""
+    prior = np.log([0.7, 0.1, 0.1, 0.1])
+    root, fn = bandit([0.0, 1.0, 2.0, 3.0], prior_logits=prior)
+    picks = {}
+    for scale in (0.0, 0.01, 0.1):
+        out = search(root, fn, gumbel_settings(4, 8, max_considered=4, value_scale=scale), np.random.default_rng(0))
+        picks[scale] = select_action(out).tolist()[0]
+        z = prior + (MAXVISIT_INIT + out.visit_counts[0].max()) * scale * out.root_q[0] / 3.0  # rescaled q = q / 3
+        np.testing.assert_allclose(out.improved_policy[0], np.exp(z) / np.exp(z).sum(), rtol=1e-6)
+    assert picks == {0.0: 0, 0.01: 0, 0.1: 3}
+    with pytest.raises(ValueError, match="value_scale"):
+        gumbel_settings(4, 8, value_scale=-0.1)
+
+
+def test_value_scale_ramp_of_the_config():
+    from emts.training.config import SearchConfig
+
+    ramp = SearchConfig(value_scale=0.1, value_scale_start=0.02, value_scale_ramp_steps=40_000)
+    assert [round(ramp.value_scale_at(t), 6) for t in (0, 20_000, 40_000, 90_000)] == [0.02, 0.06, 0.1, 0.1]
+    assert SearchConfig(value_scale=0.05, value_scale_start=0.0).value_scale_at(0) == 0.05  # no ramp: constant
+
+
 def test_only_the_considered_children_are_simulated():
     # prior favours children 0 and 1; with m = 2 the others are never visited, however good
     root, fn = bandit([0.0, 0.5, 9.0, 9.0], prior_logits=np.log([0.4, 0.4, 0.1, 0.1]))

@@ -48,11 +48,12 @@ def considered_visits(max_considered: int, num_simulations: int) -> np.ndarray:
 
 
 def completed_q(q: np.ndarray, visits: np.ndarray, prior: np.ndarray, valid: np.ndarray,
-                raw_value: np.ndarray) -> np.ndarray:
+                raw_value: np.ndarray, value_scale: float = VALUE_SCALE) -> np.ndarray:
     """``sigma(completed q)`` [B, K] float64 (invalid children 0).
 
     ``q`` [B, K] edge Q of the root children, ``visits`` [B, K], ``prior`` [B, K] normalised,
-    ``valid`` [B, K] bool, ``raw_value`` [B] the network's value of the root."""
+    ``valid`` [B, K] bool, ``raw_value`` [B] the network's value of the root, ``value_scale``
+    mctx's ``c_scale`` (0: Q does not count, the prior alone decides)."""
     seen = (visits > 0) & valid
     n_total = np.where(valid, visits, 0).sum(axis=1)
     p = np.maximum(prior, np.finfo(np.float64).tiny)
@@ -64,7 +65,7 @@ def completed_q(q: np.ndarray, visits: np.ndarray, prior: np.ndarray, valid: np.
     hi = np.where(valid, completed, -np.inf).max(axis=1, keepdims=True)
     rescaled = (completed - lo) / np.maximum(hi - lo, RESCALE_EPS)
     max_visit = np.where(valid, visits, 0).max(axis=1, keepdims=True)
-    return np.where(valid, (MAXVISIT_INIT + max_visit) * VALUE_SCALE * rescaled, 0.0)
+    return np.where(valid, (MAXVISIT_INIT + max_visit) * value_scale * rescaled, 0.0)
 
 
 def considered_score(considered_visit: np.ndarray, gumbel: np.ndarray, log_prior: np.ndarray,

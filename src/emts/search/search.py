@@ -150,7 +150,7 @@ def search(
 
     def sigma_q() -> np.ndarray:  # [B, K] Gumbel's transformed completed Q of the root children
         return gumbel_root.completed_q(_root_q(tree), tree.children_visits[:, 0, :], prior, valid,
-                                       tree.node_raw_values[:, 0])
+                                       tree.node_raw_values[:, 0], float(settings.value_scale))
 
     for sim in range(s_count + 1):
         in_action = np.empty((batch, a_dim), dtype=np.float32)

@@ -109,6 +109,8 @@ class SearchSettings:
       ``max_considered`` best children by ``g + logits``, ``g ~ gumbel_scale * Gumbel(0, 1)``,
       share the simulations by sequential halving and the search itself picks the action,
       ``SearchOutput.chosen``; Dirichlet noise is not added). ``gumbel_scale`` 0 = greedy.
+      ``value_scale`` (mctx's ``c_scale``) weighs the rescaled Q against the prior logits in
+      ``sigma(q) = (50 + max N) * value_scale * q``, in the choice and the improved policy.
     * ``max_depth``: most edges one simulation descends (None = unlimited). An already
       expanded node reached at ``max_depth`` is re-evaluated with its stored network value.
     * ``root_dirichlet_alpha`` / ``root_exploration_fraction``: root noise
@@ -130,6 +132,7 @@ class SearchSettings:
     root_selection: str = "puct"
     max_considered: int = 16  # m (Gumbel MuZero / mctx default)
     gumbel_scale: float = 1.0
+    value_scale: float = 0.1  # c_scale of a Gumbel root's sigma(q) (mctx: 0.1): the weight of Q against the prior
 
     def __post_init__(self) -> None:
         if int(self.num_simulations) < 1:
@@ -156,5 +159,7 @@ class SearchSettings:
             raise ValueError(f"max_considered must be >= 1, got {self.max_considered}")
         if float(self.gumbel_scale) < 0.0:
             raise ValueError(f"gumbel_scale must be >= 0, got {self.gumbel_scale}")
+        if float(self.value_scale) < 0.0:
+            raise ValueError(f"value_scale must be >= 0, got {self.value_scale}")
         if self.max_depth is not None and int(self.max_depth) < 1:
             raise ValueError(f"max_depth must be >= 1 or None, got {self.max_depth}")

@@ -37,6 +37,7 @@ class ActParams(NamedTuple):
     noise: bool = False  # root Dirichlet noise (self-play only)
     random_child: float = 0.0  # probability of executing a uniformly drawn valid root child (self-play only)
     simulations: int = 0  # simulations of this call (the search.simulations_start ramp); 0 = the settings' own
+    value_scale: float = -1.0  # a Gumbel root's value_scale of this call (the search.value_scale ramp); < 0 = the settings'
 
 
 class Plan(NamedTuple):
@@ -90,6 +91,8 @@ class Actor:
         settings = self.settings
         if params.simulations and params.simulations != settings.num_simulations:
             settings = dataclasses.replace(settings, num_simulations=int(params.simulations))
+        if params.value_scale >= 0.0 and params.value_scale != settings.value_scale:
+            settings = dataclasses.replace(settings, value_scale=float(params.value_scale))
         if not params.noise and (settings.root_exploration_fraction > 0.0 or settings.gumbel_scale > 0.0):
             # evaluation: no root noise, and a Gumbel root picks greedily (g = 0)
             settings = dataclasses.replace(settings, root_exploration_fraction=0.0, gumbel_scale=0.0)
@@ -145,4 +148,4 @@ def search_settings(cfg, adapter: ActionAdapter) -> SearchSettings:
                           discount=cfg.targets.discount, pb_c_init=s.pb_c_init, pb_c_base=s.pb_c_base,
                           root_dirichlet_alpha=s.dirichlet_alpha, root_exploration_fraction=s.exploration_fraction,
                           normalization=s.normalization, unvisited_value=s.unvisited_value,
-                          root_selection=s.root_selection, max_considered=s.max_considered)
+                          root_selection=s.root_selection, max_considered=s.max_considered, value_scale=s.value_scale)

@@ -140,6 +140,6 @@ def load_trained_agent(path: str | Path, overrides: dict | None = None) -> Train
     actor = Actor(net, parts.adapter, search_settings(cfg, parts.adapter), seed=cfg.seed)
     steps = int(state["counters"]["env_steps"])
     params = ActParams(root=build.root_params(cfg, steps), temperature=0.0, noise=False,
-                       simulations=cfg.search.simulations_at(steps))
+                       simulations=cfg.search.simulations_at(steps), value_scale=cfg.search.value_scale_at(steps))
     return TrainedAgent(actor, params, f"{cfg.algo}@{steps}", parts.adapter.decision_steps, build.obs_shape(cfg),
                         cfg.scenario)

@@ -70,6 +70,21 @@ class SearchConfig:
                                    "throughout): a young model's look-ahead is trusted less", low=0, high=10000)
     simulations_ramp_steps: int = param(0, "env steps over which the simulations rise from simulations_start to "
                                         "num_simulations", low=0)
+    value_scale: float = param(0.1, "Gumbel root: c_scale of sigma(q) = (50 + max N) * c_scale * rescaled Q, the "
+                               "weight of the model's Q against the prior logits (mctx: 0.1)", low=0.0, high=10.0)
+    value_scale_start: float = param(0.1, "Gumbel root: value_scale at env step 0, moving linearly to value_scale over "
+                                     "value_scale_ramp_steps (self-play and evaluation): a young model's Q, which "
+                                     "does not foresee crashes yet, is trusted less than the experts' prior",
+                                     low=0.0, high=10.0)
+    value_scale_ramp_steps: int = param(0, "env steps over which value_scale moves from value_scale_start to "
+                                        "value_scale (0 = value_scale throughout)", low=0)
+
+    def value_scale_at(self, env_steps: int) -> float:
+        """The Gumbel root's value_scale at ``env_steps`` (the ramp from value_scale_start)."""
+        if self.value_scale_ramp_steps <= 0:
+            return float(self.value_scale)
+        frac = min(max(int(env_steps), 0) / self.value_scale_ramp_steps, 1.0)
+        return float(self.value_scale_start + (self.value_scale - self.value_scale_start) * frac)
 
     def simulations_at(self, env_steps: int) -> int:
         """Simulations per decision at ``env_steps`` (the ramp of ``simulations_start``)."""

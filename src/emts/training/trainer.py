@@ -179,7 +179,7 @@ class Trainer:
         return ActParams(root=build.root_params(self.cfg, t), temperature=self.cfg.temperature.value(t),
                          noise=noise and self.cfg.search.exploration_fraction > 0,
                          random_child=self.cfg.selfplay.random_child_fraction if noise else 0.0,
-                         simulations=self.cfg.search.simulations_at(t))
+                         simulations=self.cfg.search.simulations_at(t), value_scale=self.cfg.search.value_scale_at(t))
 
     def schedule_values(self) -> dict[str, float]:
         t = self.counters.env_steps
