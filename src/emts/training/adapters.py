@@ -139,8 +139,9 @@ class LatentSkillAdapter(_ContinuousAdapter):
 
     def root_children(self, net, out, obs, k, gen, rng, params):
         """K samples from ``alpha mean_n pi_n + (1 - alpha) f``, optionally the N experts' latents
-        in the first slots and M primitives in the last, prior ``P_adj`` (:mod:`emts.search.emts_root`, which holds the arithmetic;
-        here the network and the experts draw the samples and give the densities)."""
+        in the first slots and M primitives in the last, prior ``P_adj`` (:mod:`emts.search.emts_root`,
+        which holds the arithmetic; here the network and the experts draw the samples and give the
+        densities)."""
         speeds = obs.speed  # [B] m/s
         latents = self.experts.latents(obs.image, speeds)  # [B, N, d]
         net_z, _ = net.sample_children(out.policy, k, gen)  # [B, K, d]
