@@ -59,9 +59,25 @@ algorithms:
       experts:                   # the expert schedules decay over the cell's budget
         alpha: {start: 0.5, end: 0.1, decay_steps: 150000}
         gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
-      # Gumbel MuZero's root over 8 of the K children, the same 100 simulations: ahead of pUCT on the paper
-      # highway and roundabout from 20 k env steps on (docs/journal/2026-12-17-gumbel-root-100-simulations.md)
-      search: {root_selection: gumbel, max_considered: 8}
+        expert_children: true    # the first 3 of the K root children are the experts' latents
+        equal_peaks: true        # each encoder's density over its own peak in the prior's max
+      # f's spread floor: without it f collapses onto the expert latents it is trained towards
+      # (docs/journal/2026-12-17-expert-children.md)
+      network: {log_std_min: -1.5}
+      # Gumbel MuZero's root over 8 of the K children, the same 100 simulations (ahead of pUCT on
+      # the paper highway and roundabout: docs/journal/2026-12-17-gumbel-root-100-simulations.md);
+      # sigma(q)'s scale ramps 0.01 -> 0.1 over the budget so the young model's Q does not pull f
+      # to its fast skills (docs/journal/2026-12-17-expert-children.md)
+      search:
+        root_selection: gumbel
+        max_considered: 8
+        value_scale: 0.1
+        value_scale_start: 0.01
+        value_scale_ramp_steps: 150000
+    scenario_settings:           # experts.weights: each encoder's completion driving alone there
+      highway: {experts: {weights: [0.78, 0.16, 0.35]}}          # normal, aggressive, cruise
+      roundabout: {experts: {weights: [0.17, 0.28, 0.18]}}
+      intersection: {experts: {weights: [0.41, 0.22, 0.24]}}
   muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
   smz-discrete: {hours_per_cell: 5.0}        # K of the 49 actions sampled
   smz-continuous: {hours_per_cell: 5.0}      # K continuous actions sampled

@@ -19,9 +19,10 @@ from pathlib import Path
 from emts.experiments.grid import Cell
 
 EVAL_CSV = "eval.csv"
-# TrainConfig keys that change how a run executes or logs, not what it learns
+# TrainConfig keys that change how a run executes or logs, not what it learns (eval.at_start: whether
+# the untrained network is evaluated too)
 EXECUTION_KEYS = ("env_steps", "threads", "conv_bf16", "log.", "checkpoint.", "selfplay.workers", "selfplay.groups",
-                  "selfplay.worker_timeout_s", "eval.workers", "eval.groups")
+                  "selfplay.worker_timeout_s", "eval.workers", "eval.groups", "eval.at_start")
 
 
 @dataclass(frozen=True)
