@@ -59,6 +59,15 @@ def checkpoint_steps(run_dir: Path) -> int:
         return -1
 
 
+def committed_eval_steps(res_dir: Path) -> int:
+    """The last env_steps of a cell's committed eval.csv, or -1."""
+    try:
+        rows = (res_dir / "eval.csv").read_text().splitlines()[1:]
+        return int(float(rows[-1].split(",")[0])) if rows else -1
+    except (OSError, ValueError, IndexError):
+        return -1
+
+
 def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_draws_its_figure(tmp_path, capsys):
     """Two toy cells: the runner is SIGKILLed (with its trainer) in the middle of the second cell; the
     next run skips the first, resumes the second from its checkpoint; status reads done from the
@@ -66,13 +75,15 @@ def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_dra
     budget = 3000
     grid = write_grid(tmp_path, TOY_GRID.format(budget=budget))
     run1 = tmp_path / "runs" / "toy2" / "toy" / "emts" / "seed1"
+    res1 = tmp_path / "results" / "toy2" / "toy" / "emts" / "seed1"
     log = open(tmp_path / "first.log", "w")
     proc = subprocess.Popen([*EMTS, "experiment", "run", str(grid)], cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
     t0, killed_at = time.time(), -1
     while time.time() - t0 < 240 and proc.poll() is None:
+        committed = committed_eval_steps(res1)  # exported while the cell trains, after each checkpoint
         s = checkpoint_steps(run1)
-        if 1000 <= s < budget:
+        if 1000 <= committed and 0 < s < budget:
             os.killpg(proc.pid, signal.SIGKILL)  # the runner and its trainer, as a machine going down would
             killed_at = s
             break
@@ -85,6 +96,7 @@ def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_dra
     assert cells["toy/emts/seed0"]["state"] == "done" and cells["toy/emts/seed0"]["env_steps"] >= budget
     assert cells["toy/emts/seed1"]["state"] == "partial"
     assert cells["toy/emts/seed1"]["checkpoint_env_steps"] >= killed_at
+    assert 1000 <= committed_eval_steps(res1) <= cells["toy/emts/seed1"]["checkpoint_env_steps"]  # before the kill
     assert cells["toy/emts/seed0"]["last_eval"]["env_steps"] >= budget
     assert 0 <= cells["toy/emts/seed0"]["last_eval"]["success_rate"] <= 1
 

@@ -83,8 +83,10 @@ def metadrive_config(cfg: EnvConfig, render_3d: bool = False) -> dict[str, Any]:
 def metadrive_env_class(cfg: EnvConfig):
     """The MetaDrive env class of a scenario: the ego-frame view, plus emts's map and traffic
     managers where the record asks for them (:mod:`emts.envs.traffic`)."""
+    from emts.envs import metadrive_speedups
     from emts.envs.bev import ego_frame_metadrive_class
 
+    metadrive_speedups.install()  # the same simulation, faster traffic bookkeeping
     base = ego_frame_metadrive_class()
     spec = cfg.spec
     if not spec.traffic.emts_manager:

@@ -8,7 +8,9 @@ SIGTERM too if the runner itself dies (Linux PR_SET_PDEATHSIG), so no orphan kee
 
 While a cell trains the runner watches its checkpoints: each checkpoint written right after an
 evaluation that beats the best so far is copied (network + the state the agent loader reads) to
-``RUN/best/``, the network ``emts experiment ship`` puts in the package.
+``RUN/best/``, the network ``emts experiment ship`` puts in the package; and every new checkpoint
+re-exports the cell's results, so the committed curve of a partial cell is never older than its
+last checkpoint (a machine can be replaced in the middle of a cell, before the runner's own end).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from emts.experiments.state import Layout, cell_state, checkpoint_state, final_p
 from emts.utils.io import atomic_write_json, atomic_write_text
 
 BEST_DIR = "best"
-POLL_S = 2.0
+POLL_S = 1.0  # s between looks at the trainer: its checkpoints, the deadline
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,16 @@ def update_best(run_dir: Path) -> dict | None:
     tmp.rename(best_dir)
     shutil.rmtree(old, ignore_errors=True)
     return last
+
+
+def _latest_checkpoint_name(run_dir: Path) -> str | None:
+    from emts.training.checkpoint import latest_checkpoint
+
+    try:
+        ckpt = latest_checkpoint(run_dir)
+    except (UserError, OSError):
+        return None
+    return None if ckpt is None else ckpt.name
 
 
 def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
@@ -211,7 +223,7 @@ class Runner:
                                "its demonstrations are not recorded yet")
         started = time.time()
         cmd = train_command(cell, run_dir, resume)
-        rc, why = self._supervise(cmd, run_dir)
+        rc, why = self._supervise(cmd, run_dir, on_checkpoint=lambda: export_cell(cell, self.layout))
         update_best(run_dir)
         after = cell_state(cell, self.layout)
         session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)), "wall_s": round(time.time() - started, 1),
@@ -297,11 +309,13 @@ class Runner:
                 "env": yaml.safe_load((out / "env.yaml").read_text())["env"], "summary": ev["summary"],
                 "episodes": ev.get("episodes", [])})
 
-    def _supervise(self, cmd: list[str], run_dir: Path) -> tuple[int, str]:
-        """Run one trainer; SIGTERM it at the deadline (it checkpoints), SIGKILL after the grace period."""
+    def _supervise(self, cmd: list[str], run_dir: Path, on_checkpoint=None) -> tuple[int, str]:
+        """Run one trainer; SIGTERM it at the deadline (it checkpoints), SIGKILL after the grace period.
+        ``on_checkpoint()`` runs after each new checkpoint the trainer writes."""
         kw = {"preexec_fn": _die_with_parent} if sys.platform.startswith("linux") else {}
         proc = subprocess.Popen(cmd, **kw)
         why, term_at = "", None
+        seen = _latest_checkpoint_name(run_dir)
         try:
             while True:
                 try:
@@ -310,6 +324,13 @@ class Runner:
                 except subprocess.TimeoutExpired:
                     pass
                 update_best(run_dir)
+                latest = _latest_checkpoint_name(run_dir)
+                if on_checkpoint is not None and latest != seen:
+                    seen = latest
+                    try:
+                        on_checkpoint()
+                    except (OSError, ValueError, UserError):  # pruned or half-read meanwhile: the next checkpoint retries
+                        seen = None
                 if term_at is None and self.time_left() <= 0:
                     why, term_at = "time limit", time.time()
                     self.log("emts experiment: time limit reached; asking the trainer to checkpoint and stop")

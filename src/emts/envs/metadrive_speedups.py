@@ -1,0 +1,167 @@
+"""Faster MetaDrive traffic, step for step the same simulation.
+
+On the paper protocol's dense maps (about 40 IDM vehicles) MetaDrive 0.4.3 spends most of a step
+in pure-Python bookkeeping for the traffic: the IDM's search for the vehicles ahead and behind,
+the lidar's broad-phase lookup of the objects it hit, and each traffic vehicle's ``after_step``,
+which also computes the navigation vector and the step statistics that only an agent's
+observation and ``info`` read. :func:`install` replaces four of those functions with versions
+that compute the same values (the same arithmetic in the same order, fewer repeated property
+look-ups) and skip the statistics nobody reads for traffic. ``tests/test_envs_speedups.py``
+checks that every vehicle's position, heading and speed stay bit-identical over a few hundred
+steps of the paper highway and the intersection, with and without them.
+
+Installed by :class:`emts.envs.scenarios.DrivingEnv` before it builds MetaDrive (every process
+that drives: self-play and evaluation workers, the experts, the tests); :func:`uninstall` puts the
+stock functions back.
+"""
+
+from __future__ import annotations
+
+import math
+
+_STOCK: dict = {}
+
+
+def _is_agent(vehicle) -> bool:
+    for agent in vehicle.engine.agents.values():
+        if agent is vehicle:
+            return True
+    return False
+
+
+def _front_back_objs(cls, objs, lane, position, max_distance, ref_lanes=None):
+    """``FrontBackObjects.get_find_front_back_objs`` with each object's lane and position read once."""
+    if ref_lanes is not None:
+        assert lane in ref_lanes
+    idx = lane.index[-1] if ref_lanes is not None else None
+    left_lane = ref_lanes[idx - 1] if ref_lanes is not None and idx > 0 else None
+    right_lane = ref_lanes[idx + 1] if ref_lanes is not None and idx + 1 < len(ref_lanes) else None
+    lanes = [left_lane, lane, right_lane]
+
+    min_front_long = [max_distance if ln is not None else None for ln in lanes]
+    min_back_long = [max_distance if ln is not None else None for ln in lanes]
+    front_ret = [None, None, None]
+    back_ret = [None, None, None]
+    find_front_in_current_lane = [False, False, False]
+    find_back_in_current_lane = [False, False, False]
+    current_long = [ln.local_coordinates(position)[0] if ln is not None else None for ln in lanes]
+    left_long = [ln.length - current_long[i] if ln is not None else None for i, ln in enumerate(lanes)]
+
+    # the stock loop reads obj.lane for every (lane, obj) and obj.position where it needs it;
+    # both are pure reads within a call, so read them once (objs is a set: iterate it once, in its order)
+    objs = list(objs)
+    obj_lanes = [obj.lane for obj in objs] if any(ln is not None for ln in lanes) else []
+    positions: list = [None] * len(objs)
+    for i, ln in enumerate(lanes):
+        if ln is None:
+            continue
+        for j, obj in enumerate(objs):
+            obj_lane = obj_lanes[j]
+            if obj_lane is ln:
+                if positions[j] is None:
+                    positions[j] = obj.position
+                long = ln.local_coordinates(positions[j])[0] - current_long[i]
+                if min_front_long[i] > long > 0:
+                    min_front_long[i] = long
+                    front_ret[i] = obj
+                    find_front_in_current_lane[i] = True
+                if long < 0 and abs(long) < min_back_long[i]:
+                    min_back_long[i] = abs(long)
+                    back_ret[i] = obj
+                    find_back_in_current_lane[i] = True
+            elif not find_front_in_current_lane[i] and ln.is_previous_lane_of(obj_lane):
+                if positions[j] is None:
+                    positions[j] = obj.position
+                long = obj_lane.local_coordinates(positions[j])[0] + left_long[i]
+                if min_front_long[i] > long > 0:
+                    min_front_long[i] = long
+                    front_ret[i] = obj
+            elif not find_back_in_current_lane[i] and obj_lane.is_previous_lane_of(ln):
+                if positions[j] is None:
+                    positions[j] = obj.position
+                long = obj_lane.length - obj_lane.local_coordinates(positions[j])[0] + current_long[i]
+                if min_back_long[i] > long:
+                    min_back_long[i] = long
+                    back_ret[i] = obj
+    return cls(front_ret, back_ret, min_front_long, min_back_long)
+
+
+def _is_previous_lane_of(self, target_lane, error_region=1e-1):
+    """``AbstractLane.is_previous_lane_of``: the same sum, on Python floats instead of numpy scalars."""
+    end, start = self.end, target_lane.start
+    dx = float(end[0]) - float(start[0])
+    dy = float(end[1]) - float(start[1])
+    return math.sqrt(dx * dx + dy * dy) < error_region  # x**2 of a float64 is x*x, correctly rounded
+
+
+def _object_from_node(node):
+    """``metadrive.utils.utils.get_object_from_node`` with one tag look-up and no dict per call."""
+    from metadrive.engine.engine_utils import get_engine
+    from metadrive.type import MetaDriveType
+
+    tag = node.getPythonTag(node.getName())
+    if tag is None:
+        return None
+    name = tag.base_object_name
+    if MetaDriveType.is_lane(tag.type_name):
+        return get_engine().current_map.road_network.get_lane(name)
+    return get_engine().get_objects([name])[name]
+
+
+def _traffic_after_step(self):
+    """``BaseVehicle.after_step`` for an agent; for traffic only what the simulation reads back
+    (its lane, contacts, distance to the road's edges, out-of-route flag): the energy, overtake and
+    navigation-command statistics go into a step-info dict the traffic manager drops."""
+    if _is_agent(self):
+        return _STOCK["after_step"](self)
+    if self.navigation and self.config["navigation_module"]:
+        self.navigation.update_localization(self)
+    self._state_check()
+    self.update_dist_to_left_right()
+    self.out_of_route = self._out_of_route()
+    return {}
+
+
+def _checkpoint_info(self, lanes_id, ref_lane, ego_vehicle):
+    """The navigation vector is an agent's observation; traffic's is never read (zeros stay)."""
+    if self._show_navi_info or _is_agent(ego_vehicle):
+        return _STOCK["checkpoint_info"](self, lanes_id, ref_lane, ego_vehicle)
+    return self._navi_info[:self.CHECK_POINT_INFO_DIM], 0.0, None
+
+
+def _targets():
+    from metadrive.component.lane.abs_lane import AbstractLane
+    from metadrive.component.navigation_module.node_network_navigation import NodeNetworkNavigation
+    from metadrive.component.sensors import lidar
+    from metadrive.component.vehicle.base_vehicle import BaseVehicle
+    from metadrive.policy.idm_policy import FrontBackObjects
+
+    return {
+        "front_back": (FrontBackObjects, "get_find_front_back_objs", classmethod(_front_back_objs)),
+        "is_previous": (AbstractLane, "is_previous_lane_of", _is_previous_lane_of),
+        "object_from_node": (lidar, "get_object_from_node", _object_from_node),
+        "after_step": (BaseVehicle, "after_step", _traffic_after_step),
+        "checkpoint_info": (NodeNetworkNavigation, "_get_info_for_checkpoint", _checkpoint_info),
+    }
+
+
+def install() -> None:
+    """Replace the stock functions (idempotent)."""
+    if _STOCK:
+        return
+    for key, (owner, name, fast) in _targets().items():
+        _STOCK[key] = owner.__dict__[name]
+        setattr(owner, name, fast)
+
+
+def uninstall() -> None:
+    """Put the stock functions back."""
+    if not _STOCK:
+        return
+    for key, (owner, name, _) in _targets().items():
+        setattr(owner, name, _STOCK[key])
+    _STOCK.clear()
+
+
+def installed() -> bool:
+    return bool(_STOCK)
