@@ -162,6 +162,19 @@ def test_grid_runs_is_killed_in_a_cell_resumes_it_skips_the_finished_one_and_dra
     agent = load_trained_agent(agents / "toy")  # what pretrained:SCENARIO loads
     assert agent.name == f"emts@{meta['counters']['env_steps']}"
 
+    # an agent already shipped that evaluated better stays, unless --replace
+    better = {**meta, "evals": [{**meta["evals"][-1], "success_rate": 1.0, "completion_rate": 1.0}]}
+    (agents / "toy" / "state.json").write_text(json.dumps(better))
+    capsys.readouterr()
+    ship = ["experiment", "ship", str(grid), "--runs", str(tmp_path / "runs" / "toy2"), "--out", str(agents), "--json"]
+    assert main(ship) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["kept"] and out["success_rate"] == 1.0 and out["candidate"]["success_rate"] == meta["evals"][-1]["success_rate"]
+    assert json.loads((agents / "toy" / "state.json").read_text()) == better
+    assert main(ship + ["--replace"]) == 0
+    assert not json.loads(capsys.readouterr().out)["kept"]
+    assert json.loads((agents / "toy" / "state.json").read_text())["evals"][-1]["success_rate"] == best["success_rate"]
+
 
 def test_time_limit_stops_the_running_cell_and_leaves_the_rest(tmp_path, capsys):
     grid = write_grid(tmp_path, TOY_GRID.format(budget=20000))

@@ -34,8 +34,10 @@ def test_expert_children_keep_the_toy_task_solved_with_a_policy_std_floor(tmp_pa
     about 0.2 (docs/journal/2026-12-17-expert-children.md)."""
     from emts.training.trainer import train
 
-    res = train(toy_config(env_steps=8000, experts={"expert_children": True}, network={"log_std_min": -1.5}),
-                tmp_path / "run")
+    # the serial loop: self-play and updates in a fixed order, so the run is the same under any load
+    # (beside the learner, how far self-play runs ahead of the updates depends on the machine)
+    res = train(toy_config(env_steps=8000, experts={"expert_children": True}, network={"log_std_min": -1.5},
+                           backend="serial"), tmp_path / "run")
     assert len(res.evals) >= 3 and res.evals[-1]["env_steps"] >= 8000
     assert min(e["success_rate"] for e in res.evals) >= 0.9, res.evals
 

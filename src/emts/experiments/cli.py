@@ -75,7 +75,8 @@ def cmd_ship(args) -> int:
     layout = _layout(args, grid)
     scenarios = [args.scenario] if args.scenario else list(grid.scenarios)
     for s in scenarios:
-        print_result(ship_agent(grid, layout, s, args.algo, Path(args.out) if args.out else None), args.json)
+        print_result(ship_agent(grid, layout, s, args.algo, Path(args.out) if args.out else None, args.replace),
+                     args.json)
     return 0
 
 
@@ -134,6 +135,8 @@ def register(sub) -> None:
     h.add_argument("--scenario", default=None, help="one scenario (default: every scenario of the grid)")
     h.add_argument("--algo", default="emts", help="whose network (default emts)")
     h.add_argument("--out", default=None, metavar="DIR", help="default: the package's assets/agents/")
+    h.add_argument("--replace", action="store_true",
+                   help="ship even if the agent already there evaluated better (success, then completion)")
     h.add_argument("--json", action="store_true")
     h.set_defaults(func=cmd_ship)
     f = esub.add_parser("references", help="the experts and encoders driving alone on each scenario's evaluation "

@@ -59,7 +59,17 @@ def _candidates(grid: Grid, layout: Layout, scenario: str, algo: str) -> list[tu
     return out
 
 
-def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", out_dir: Path | None = None) -> dict:
+def _shipped_eval(meta: Path) -> dict | None:
+    try:
+        return json.loads(meta.read_text())["evals"][-1]
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        return None
+
+
+def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", out_dir: Path | None = None,
+               replace: bool = False) -> dict:
+    """Ship the best network of the scenario's cells; an agent already shipped there with a higher
+    (success, completion) stays unless ``replace``."""
     from emts.networks.muzero import MuZeroNet
     from emts.utils.run_info import git_commit
 
@@ -73,6 +83,13 @@ def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", ou
     MuZeroNet.load(src / "model.safetensors")  # a readable network, or a one-line error before anything is written
     out_dir = (Path(out_dir) if out_dir is not None else DEFAULT_AGENTS_DIR) / scenario
     weights, meta = out_dir / "model.safetensors", out_dir / "state.json"
+    shipped = _shipped_eval(meta) if weights.is_file() else None
+    if shipped is not None and not replace and _eval_key(shipped)[:2] >= _eval_key(ev)[:2]:
+        return {"scenario": scenario, "algo": algo, "cell": cell_id, "kept": True, "agent": str(out_dir),
+                "success_rate": shipped.get("success_rate"), "completion_rate": shipped.get("completion_rate"),
+                "env_steps": shipped.get("env_steps"),
+                "candidate": {"env_steps": ev.get("env_steps"), "success_rate": ev.get("success_rate"),
+                              "completion_rate": ev.get("completion_rate")}}
     with atomic_path(weights) as tmp:
         shutil.copyfile(src / "model.safetensors", tmp)
     info = {"format": AGENT_FORMAT, "kind": AGENT_KIND, "config": st["config"],
@@ -80,6 +97,6 @@ def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", ou
             "source": {"grid": grid.name, "cell": cell_id, "checkpoint": st.get("checkpoint", src.name),
                        "git_commit": git_commit()}}
     atomic_write_json(meta, info)
-    return {"scenario": scenario, "algo": algo, "cell": cell_id, "env_steps": info["counters"]["env_steps"],
+    return {"scenario": scenario, "algo": algo, "cell": cell_id, "kept": False, "env_steps": info["counters"]["env_steps"],
             "success_rate": ev.get("success_rate"), "completion_rate": ev.get("completion_rate"),
             "agent": str(out_dir), "bytes": weights.stat().st_size}
