@@ -68,6 +68,9 @@ def test_install_and_uninstall_swap_the_functions_back():
     stock = BaseVehicle.__dict__["after_step"], AbstractLane.__dict__["is_previous_lane_of"]
     assert not metadrive_speedups.installed() and all(f is not s for f, s in zip(fast, stock))
     assert stock[0].__module__.startswith("metadrive")
+    for owner, name, _ in metadrive_speedups._targets().values():  # every replaced function is MetaDrive's again
+        fn = owner.__dict__[name]
+        assert getattr(fn, "__func__", fn).__module__.startswith("metadrive"), name
     metadrive_speedups.install()
     metadrive_speedups.install()  # idempotent: the stock functions are kept, not the fast ones
     metadrive_speedups.uninstall()

@@ -2,11 +2,12 @@
 
 On the paper protocol's dense maps (about 40 IDM vehicles) MetaDrive 0.4.3 spends most of a step
 in pure-Python bookkeeping for the traffic: the IDM's search for the vehicles ahead and behind,
-the lidar's broad-phase lookup of the objects it hit, and each traffic vehicle's ``after_step``,
-which also computes the navigation vector and the step statistics that only an agent's
-observation and ``info`` read. :func:`install` replaces four of those functions with versions
-that compute the same values (the same arithmetic in the same order, fewer repeated property
-look-ups) and skip the statistics nobody reads for traffic. ``tests/test_envs_speedups.py``
+the lidar's broad-phase search for the objects around each vehicle and the look-up of the
+objects it hit (also in the lane localisation and the collision callback), and each traffic
+vehicle's ``after_step``, which also computes the navigation vector and the step statistics that
+only an agent's observation and ``info`` read. :func:`install` replaces those functions with
+versions that compute the same values (the same arithmetic and the same contact tests in the same
+order, fewer repeated look-ups) and skip the statistics nobody reads for traffic. ``tests/test_envs_speedups.py``
 checks that every vehicle's position, heading and speed stay bit-identical over a few hundred
 steps of the paper highway and the intersection, with and without them.
 
@@ -105,7 +106,36 @@ def _object_from_node(node):
     name = tag.base_object_name
     if MetaDriveType.is_lane(tag.type_name):
         return get_engine().current_map.road_network.get_lane(name)
-    return get_engine().get_objects([name])[name]
+    return get_engine()._spawned_objects[name]  # what get_objects([name])[name] reads
+
+
+def _surrounding_objects(self, vehicle, radius=50):
+    """``Lidar.get_surrounding_objects``: the same contact test and the same set, built in the same
+    order, with the detector, the engine and the object table looked up once per call; lanes are
+    skipped by their tag instead of being looked up and then dropped."""
+    from metadrive.type import MetaDriveType
+    from metadrive.utils.coordinates_shift import panda_vector
+
+    detector = self.broad_detectors.get(int(radius))
+    if detector is None:
+        detector = self.get_broad_phase_detector(radius)
+    detector.setPos(panda_vector(vehicle.position))
+    node = detector.node()
+    engine = vehicle.engine
+    contacts = engine.physics_world.dynamic_world.contactTest(node, True).getContacts()
+    spawned = engine._spawned_objects
+    is_lane = MetaDriveType.is_lane
+    objs = set()
+    for contact in contacts:
+        other = contact.getNode0()
+        if other == node:  # the stock code drops the detector from the pair with list.remove
+            other = contact.getNode1()
+        tag = other.getPythonTag(other.getName())
+        if tag is None or is_lane(tag.type_name):
+            continue
+        objs.add(spawned[tag.base_object_name])
+    objs.discard(vehicle)
+    return objs
 
 
 def _traffic_after_step(self):
@@ -133,13 +163,21 @@ def _targets():
     from metadrive.component.lane.abs_lane import AbstractLane
     from metadrive.component.navigation_module.node_network_navigation import NodeNetworkNavigation
     from metadrive.component.sensors import lidar
+    from metadrive.component.vehicle import base_vehicle
     from metadrive.component.vehicle.base_vehicle import BaseVehicle
+    from metadrive.engine.core import collision_callback
     from metadrive.policy.idm_policy import FrontBackObjects
+    from metadrive.utils.pg import utils as pg_utils
 
     return {
         "front_back": (FrontBackObjects, "get_find_front_back_objs", classmethod(_front_back_objs)),
         "is_previous": (AbstractLane, "is_previous_lane_of", _is_previous_lane_of),
+        # each module that imported metadrive.utils.utils.get_object_from_node by name
         "object_from_node": (lidar, "get_object_from_node", _object_from_node),
+        "object_from_node_localization": (pg_utils, "get_object_from_node", _object_from_node),
+        "object_from_node_collisions": (collision_callback, "get_object_from_node", _object_from_node),
+        "object_from_node_vehicle": (base_vehicle, "get_object_from_node", _object_from_node),
+        "surrounding_objects": (lidar.Lidar, "get_surrounding_objects", _surrounding_objects),
         "after_step": (BaseVehicle, "after_step", _traffic_after_step),
         "checkpoint_info": (NodeNetworkNavigation, "_get_info_for_checkpoint", _checkpoint_info),
     }
