@@ -438,3 +438,36 @@ def test_consistency_loss_hand_checks_and_no_gradient_into_its_target():
     loss.backward()
     assert pred.grad is not None and float(pred.grad.abs().sum()) > 0
     assert all(p.grad is None for p in net.parameters())  # nothing flows into the representation target
+
+
+def test_expert_aux_loss_hand_computed_and_zero_at_the_experts_latents():
+    """experts.aux_loss_weight's term (the authors' fork): mean over components m < min(M, N) of
+    |tanh(mean_m) - latent_m|^2, masked over the batch (divided by B, as every MuZero loss here);
+    it vanishes where each component's squashed mean is its expert's latent, and a gradient step
+    on it moves the means towards the latents."""
+    from emts.training.losses import expert_aux_loss
+
+    b, m, d = 3, 3, 2
+    means = torch.tensor([[[0.0, 0.0], [1.0, -1.0], [0.5, 0.5]],
+                          [[0.2, 0.1], [0.0, 0.3], [2.0, 2.0]],
+                          [[9.0, 9.0], [9.0, 9.0], [9.0, 9.0]]])  # [B, M, D], pre-squash
+    latents = torch.tensor([[[0.5, 0.0], [0.0, 0.0]],
+                            [[0.0, 0.0], [0.0, 0.0]],
+                            [[0.0, 0.0], [0.0, 0.0]]])  # N = 2 experts: component 3 is free
+    policy = torch.cat([torch.zeros(b, m), means.reshape(b, -1), torch.zeros(b, m * d)], dim=1)
+    mask = torch.tensor([1.0, 1.0, 0.0])  # the third row is past the episode's end
+    t = math.tanh
+    row0 = ((t(0.0) - 0.5) ** 2 + 0.0 + (t(1.0) ** 2 + t(-1.0) ** 2)) / 2
+    row1 = ((t(0.2) ** 2 + t(0.1) ** 2) + (t(0.0) ** 2 + t(0.3) ** 2)) / 2
+    got = expert_aux_loss(policy, latents, m, d, mask)
+    assert float(got) == pytest.approx((row0 + row1) / 3, rel=1e-6)
+    at_latents = policy.clone()
+    at_latents[:, m:m + 2 * d] = torch.atanh(latents.clamp(-0.999, 0.999)).reshape(b, -1)
+    assert float(expert_aux_loss(at_latents, latents, m, d, torch.ones(b))) == pytest.approx(0.0, abs=1e-10)
+    p = policy.clone().requires_grad_(True)
+    loss = expert_aux_loss(p, latents, m, d, mask)
+    loss.backward()
+    assert float(p.grad[:, :m].abs().sum()) == 0.0 and float(p.grad[:, m + 2 * d:].abs().sum()) == 0.0  # logits, 3rd mean, stds
+    assert float(p.grad[2].abs().sum()) == 0.0  # masked row
+    stepped = (p - 0.5 * p.grad).detach()
+    assert float(expert_aux_loss(stepped, latents, m, d, mask)) < float(loss)
