@@ -470,4 +470,4 @@ def test_expert_aux_loss_hand_computed_and_zero_at_the_experts_latents():
     assert float(p.grad[:, :m].abs().sum()) == 0.0 and float(p.grad[:, m + 2 * d:].abs().sum()) == 0.0  # logits, 3rd mean, stds
     assert float(p.grad[2].abs().sum()) == 0.0  # masked row
     stepped = (p - 0.5 * p.grad).detach()
-    assert float(expert_aux_loss(stepped, latents, m, d, mask)) < float(loss)
+    assert float(expert_aux_loss(stepped, latents, m, d, mask)) < float(loss.detach())
