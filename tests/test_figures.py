@@ -97,6 +97,26 @@ def test_figures_align_seeds_by_evaluation_name_training_scenarios_and_list_refe
     assert "neither" in capsys.readouterr().err
 
 
+def test_a_grid_scenario_without_curves_keeps_its_column_and_its_drivers(tmp_path):
+    """A scenario whose cells have no curve yet but whose references.json is in the grid's results
+    still gets a figure column (the dashed best driver) and its rows in the tables."""
+    import matplotlib.image
+
+    _fake_run(tmp_path / "res" / "highway", "emts", "emts", "highway", [(0, 0.0, 0.2), (1000, 0.5, 0.8)])
+    (tmp_path / "res" / "roundabout").mkdir()
+    (tmp_path / "res" / "roundabout" / "references.json").write_text(json.dumps({"references": [
+        {"scenario": "roundabout", "policy": "idm", "episodes": 24, "success_rate": 0.25, "completion_rate": 0.75,
+         "maps": "paper"}]}))
+    out = tmp_path / "fig"
+    assert main(["figures", str(tmp_path / "res"), "--out", str(out)]) == 0
+    rows = json.loads((out / "comparison.json").read_text())
+    assert [(r["kind"], r["scenario"], r["algo"]) for r in rows] == [
+        ("algorithm", "highway", "emts"), ("reference", "roundabout", "idm")]
+    assert (out / "drivers.md").read_text().splitlines()[0] == "| driver | roundabout: paper maps |"
+    height, width = matplotlib.image.imread(out / "comparison.png").shape[:2]
+    assert width > height  # two columns of 4.2 x 3.2 in panels; one column alone is taller than wide
+
+
 def test_policy_label_names_an_encoder_by_its_set():
     """A file's folder names the set; a shipped name (no folder) keeps the name that selects it."""
     from emts.experiments.references import policy_label

@@ -210,7 +210,9 @@ def _order(names, preferred) -> list[str]:
 
 
 def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = None,
-                      references: list[Reference] = ()) -> None:
+                      references: list[Reference] = (), scenarios: set[str] | None = None) -> None:
+    """``scenarios``: the columns (default: the curves' scenarios); a column without curves shows
+    only its best driver alone."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -218,7 +220,7 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
 
     from emts.utils.io import atomic_path
 
-    scenarios = _order({c.scenario for c in curves}, SCENARIO_ORDER)
+    scenarios = _order(scenarios or {c.scenario for c in curves}, SCENARIO_ORDER)
     algos = _order({c.algo for c in curves}, ALGO_ORDER)
     colors = dict(zip(algos, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
     fig, axes = plt.subplots(len(METRICS), len(scenarios), figsize=(4.2 * len(scenarios), 3.2 * len(METRICS)),
@@ -410,11 +412,13 @@ def cmd_figures(args) -> int:
         raise UserError("none of the runs has an evaluation log yet (eval.csv); train longer or check the paths")
     # references.json files inside the inputs (emts experiment references) join the ones given
     found = [str(f) for p in map(Path, args.runs) if p.is_dir() for f in sorted(p.rglob("references.json"))]
-    references = load_references(list(args.reference or ()) + found)
-    scenarios = {c.scenario for c in curves}
-    references = [r for r in references if r.scenario in scenarios]
+    # a scenario of the inputs is a column even before any of its cells has a curve (a grid's
+    # references.json says the grid has it); --reference files only join the curves' scenarios
+    inside = load_references(found)
+    scenarios = {c.scenario for c in curves} | {r.scenario for r in inside}
+    references = [r for r in load_references(list(args.reference or ())) + inside if r.scenario in scenarios]
     out = Path(args.out)
-    comparison_figure(curves, out / "comparison.png", args.title, references)
+    comparison_figure(curves, out / "comparison.png", args.title, references, scenarios)
     rows = summary_table(curves, references)
     rows[len(rows) - len(references):len(rows) - len(references)] = load_final_evaluations(runs)
     text = markdown_table(rows)
