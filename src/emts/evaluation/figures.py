@@ -217,12 +217,14 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     from emts.utils.io import atomic_path
 
     scenarios = _order(scenarios or {c.scenario for c in curves}, SCENARIO_ORDER)
     algos = _order({c.algo for c in curves}, ALGO_ORDER)
     colors = dict(zip(algos, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    steps_max = max((float(c.env_steps.max()) for c in curves if len(c.env_steps)), default=0.0)
     fig, axes = plt.subplots(len(METRICS), len(scenarios), figsize=(4.2 * len(scenarios), 3.2 * len(METRICS)),
                              squeeze=False, sharex="col")
     for j, scenario in enumerate(scenarios):
@@ -242,6 +244,8 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
                 ax.axhline(getattr(best_ref, metric), color="0.4", ls="--", lw=1,
                            label=f"best driver alone ({best_ref.policy})")
             ax.set_ylim(-0.03, 1.03)
+            if not any(c.scenario == scenario and len(c.env_steps) for c in curves) and steps_max:
+                ax.set_xlim(0, steps_max)  # a column without curves yet: the other columns' range
             ax.grid(alpha=0.3)
             if i == 0:
                 ax.set_title(scenario)
@@ -249,6 +253,8 @@ def comparison_figure(curves: list[Curve], out_png: Path, title: str | None = No
                 ax.set_ylabel(label)
             if i == len(METRICS) - 1:
                 ax.set_xlabel("environment steps")
+                ax.xaxis.set_major_locator(MaxNLocator(5))
+                ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g} k" if x else "0"))
     by_label: dict = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
