@@ -61,6 +61,10 @@ algorithms:
         gamma: {start: 0.5, end: 0.0, decay_steps: 150000}
         expert_children: true    # the first 3 of the K root children are the experts' latents
         equal_peaks: true        # each encoder's density over its own peak in the prior's max
+        # the authors' expert loss, 5 * MSE(mixture means, expert latents): removes the 10 k dip
+        # of the paper highway, level with the old recipe at 30 k
+        # (docs/journal/2026-12-17-experts-aux-loss.md)
+        aux_loss_weight: 5.0
       # f's spread floor: without it f collapses onto the expert latents it is trained towards
       # (docs/journal/2026-12-17-expert-children.md)
       network: {log_std_min: -1.5}
