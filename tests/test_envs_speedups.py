@@ -76,3 +76,20 @@ def test_install_and_uninstall_swap_the_functions_back():
     metadrive_speedups.uninstall()
     assert BaseVehicle.__dict__["after_step"] is stock[0]
     metadrive_speedups.install()
+
+
+def test_wrap_to_pi_is_the_stock_value_and_type_bit_for_bit():
+    from metadrive.utils import math as md_math
+
+    stock = md_math.__dict__["wrap_to_pi"] if not metadrive_speedups.installed() else metadrive_speedups._STOCK["wrap_to_pi"]
+    rng = np.random.default_rng(0)
+    edges = [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, np.nextafter(np.pi, 4.0),
+             np.nextafter(np.pi, 0.0), 1e-300, -1e-300, 1e6 + 0.1, -7.5e5, float("nan")]
+    values = edges + list(rng.uniform(-20.0, 20.0, 2000)) + list(rng.normal(0.0, 1e4, 500))
+    for v in values:
+        for x in (float(v), np.float64(v)):
+            want, got = stock(x), metadrive_speedups._wrap_to_pi(x)
+            assert type(got) is type(want), (x, type(got), type(want))
+            assert np.float64(got).tobytes() == np.float64(want).tobytes(), (x, got, want)
+    arr = rng.uniform(-10.0, 10.0, 16)  # arrays go to the stock function
+    assert np.array_equal(metadrive_speedups._wrap_to_pi(arr.copy()), stock(arr.copy()))

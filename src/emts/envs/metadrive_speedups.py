@@ -20,7 +20,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 _STOCK: dict = {}
+_F64 = np.float64
 
 
 def _is_agent(vehicle) -> bool:
@@ -159,6 +162,24 @@ def _checkpoint_info(self, lanes_id, ref_lane, ego_vehicle):
     return self._navi_info[:self.CHECK_POINT_INFO_DIM], 0.0, None
 
 
+_TAU = 2.0 * math.pi  # the stock code's 2 * np.pi
+
+
+def _wrap_to_pi(x):
+    """``metadrive.utils.math.wrap_to_pi`` for a scalar in Python float arithmetic: numpy's float64
+    remainder and Python's are the same fmod with the same sign fix, so the value is the same bit
+    for bit, and a float64 comes back as a float64. About 5x faster on a float64, which the lanes'
+    phases are (arrays go to the stock function)."""
+    kind = type(x)
+    if kind is float:
+        a = x % _TAU
+        return a - _TAU if a > math.pi else a
+    if kind is _F64:
+        a = float(x) % _TAU
+        return _F64(a - _TAU if a > math.pi else a)
+    return _STOCK["wrap_to_pi"](x)
+
+
 def _targets():
     from metadrive.component.lane.abs_lane import AbstractLane
     from metadrive.component.navigation_module.node_network_navigation import NodeNetworkNavigation
@@ -168,8 +189,17 @@ def _targets():
     from metadrive.engine.core import collision_callback
     from metadrive.policy.idm_policy import FrontBackObjects
     from metadrive.utils.pg import utils as pg_utils
+    from metadrive.base_class import base_object
+    from metadrive.component.lane import circular_lane, point_lane
+    from metadrive.policy import idm_policy
+    from metadrive.utils import coordinates_shift
+    from metadrive.utils import math as md_math
 
     return {
+        "wrap_to_pi": (md_math, "wrap_to_pi", _wrap_to_pi),
+        # each module that imported it by name (the lanes' local coordinates, headings, the IDM)
+        **{f"wrap_to_pi_{m.__name__.rsplit('.', 1)[-1]}": (m, "wrap_to_pi", _wrap_to_pi)
+           for m in (circular_lane, point_lane, base_vehicle, base_object, idm_policy, coordinates_shift)},
         "front_back": (FrontBackObjects, "get_find_front_back_objs", classmethod(_front_back_objs)),
         "is_previous": (AbstractLane, "is_previous_lane_of", _is_previous_lane_of),
         # each module that imported metadrive.utils.utils.get_object_from_node by name
