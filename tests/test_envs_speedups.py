@@ -79,9 +79,9 @@ def test_install_and_uninstall_swap_the_functions_back():
 
 
 def test_wrap_to_pi_is_the_stock_value_and_type_bit_for_bit():
-    from metadrive.utils import math as md_math
-
-    stock = md_math.__dict__["wrap_to_pi"] if not metadrive_speedups.installed() else metadrive_speedups._STOCK["wrap_to_pi"]
+    metadrive_speedups.install()  # idempotent; keeps MetaDrive's own function in _STOCK
+    stock = metadrive_speedups._STOCK["wrap_to_pi"]
+    assert stock.__module__ == "metadrive.utils.math"
     rng = np.random.default_rng(0)
     edges = [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, np.nextafter(np.pi, 4.0),
              np.nextafter(np.pi, 0.0), 1e-300, -1e-300, 1e6 + 0.1, -7.5e5, float("nan")]
