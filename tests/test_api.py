@@ -102,6 +102,9 @@ def test_search_agent_explains_its_decision(tmp_path):
     assert [e["name"] for e in ex["experts"]] == ["expert-normal", "expert-aggressive", "expert-cruise"]
     for e in ex["experts"]:
         assert e["latent"].shape == (3,) and e["actions"].shape == (10, 2)
+    # the recipe's 4 primitives fill the last slots; the others are draws from f or from an expert
+    assert len(ex["sources"]) == k and ex["sources"][-4:] == ["primitive"] * 4
+    assert set(ex["sources"][:-4]) <= {"network", "expert-normal", "expert-aggressive", "expert-cruise"}
 
 
 def test_trained_toy_agent_in_a_plain_loop(tmp_path):

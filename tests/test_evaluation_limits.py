@@ -117,3 +117,29 @@ def test_trace_command_real_episode(tmp_path):
     speeds = [d["speed_kmh"] for d in ep["decisions"]]
     assert speeds[0] < 1.0 and speeds[-1] > speeds[0] + 5  # half throttle from standstill accelerates
     assert all(d["throttle"] == pytest.approx(0.5) for d in ep["decisions"])
+
+
+def test_source_names_label_every_child():
+    import numpy as np
+
+    from emts.search.emts_root import NETWORK_SOURCE, PRIMITIVE_SOURCE, source_names
+
+    src = np.array([0, 1, NETWORK_SOURCE, 2, PRIMITIVE_SOURCE])
+    assert source_names(src, ["a", "b", "c"]) == ["a", "b", "network", "c", "primitive"]
+
+
+def test_trace_of_an_emts_agent_says_where_each_child_came_from(tmp_path):
+    """A real EMTS search (untrained network, shipped decoder and encoders) for 3 decisions on the
+    highway: every decision names its child's source, and the summary's shares add up to 1."""
+    from test_api import untrained_highway_checkpoint
+
+    ckpt = untrained_highway_checkpoint(tmp_path / "ckpt", simulations=4)
+    r = run("trace", "--scenario", "highway", "--policy", str(ckpt), "--episodes", "1", "--env.time_limit", "30",
+            "--json", "--out", str(tmp_path / "trace"))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    (ep,) = json.loads((tmp_path / "trace" / "trace.json").read_text())["episodes"]
+    names = {"network", "primitive", "expert-normal", "expert-aggressive", "expert-cruise"}
+    assert ep["decisions"] and all(d["source"] in names for d in ep["decisions"])
+    shares = summary["chosen_source_share"]
+    assert set(shares) <= names and sum(shares.values()) == pytest.approx(1.0)

@@ -27,8 +27,8 @@ from emts.errors import UserError
 PRETRAINED_DIR = Path(__file__).resolve().parent / "assets" / "agents"
 
 #: The keys of :meth:`Agent.explain` (documented in docs/api.md).
-EXPLAIN_KEYS = ("policy", "speed_mps", "actions", "latent", "chosen", "children", "visits", "visit_share", "values",
-                "valid", "root_value", "network_value", "experts")
+EXPLAIN_KEYS = ("policy", "speed_mps", "actions", "latent", "chosen", "children", "sources", "visits", "visit_share",
+                "values", "valid", "root_value", "network_value", "experts")
 
 
 def _speed_of(info: Mapping) -> float:
@@ -74,8 +74,13 @@ class _SearchPlanner:
             acts = self.adapter.env_actions(lat, np.full(len(lat), speed))  # [N, T, 2]
             names = list(getattr(self.experts, "names", None) or [f"expert-{i}" for i in range(len(lat))])
             experts = [{"name": n, "latent": lat[i].astype(np.float32), "actions": acts[i]} for i, n in enumerate(names)]
+        sources = None
+        if plan.source is not None:
+            from emts.search.emts_root import source_names
+
+            sources = source_names(plan.source[0], [e["name"] for e in experts])
         return {"speed_mps": speed, "actions": actions, "latent": plan.action[0] if self.decoder is not None else None,
-                "chosen": int(plan.child_index[0]), "children": plan.children[0], "visits": visits,
+                "chosen": int(plan.child_index[0]), "children": plan.children[0], "sources": sources, "visits": visits,
                 "visit_share": visits / max(int(visits.sum()), 1), "values": values.astype(np.float64),
                 "valid": plan.valid[0].astype(bool), "root_value": float(plan.root_value[0]),
                 "network_value": float(plan.network_value[0]), "experts": experts}
@@ -111,7 +116,8 @@ class _EncoderPlanner:
         experts = [{"name": n, "latent": lat[i], "actions": acts[i]} for i, n in enumerate(self.experts.names)]
         d = lat.shape[-1]
         return {"speed_mps": speed, "actions": acts[0], "latent": lat[0], "chosen": None,
-                "children": np.zeros((0, d), np.float32), "visits": np.zeros(0, np.int64), "visit_share": np.zeros(0),
+                "children": np.zeros((0, d), np.float32), "sources": [], "visits": np.zeros(0, np.int64),
+                "visit_share": np.zeros(0),
                 "values": np.zeros(0), "valid": np.zeros(0, bool), "root_value": None, "network_value": None,
                 "experts": experts}
 

@@ -2,8 +2,9 @@
 
 For each decision: the ego speed, the nearest car ahead in the ego's lane (gap and speed,
 from MetaDrive's traffic manager: privileged, for diagnosis only) and the mean throttle and
-steer of the executed actions. A decision *stalls* when the car stands (< ``STOPPED_KMH``)
-with no car within ``FREE_ROAD_M`` ahead in its lane. A crash lists the cars within 8 m
+steer of the executed actions, and for EMTS where the executed child came from (a draw from the
+network's f, an expert's proposal, or a primitive). A decision *stalls* when the car stands
+(< ``STOPPED_KMH``) with no car within ``FREE_ROAD_M`` ahead in its lane. A crash lists the cars within 8 m
 (longitudinal and lateral offset in the ego frame, speed).
 """
 
@@ -24,6 +25,7 @@ class Decision(NamedTuple):
     front_speed_kmh: Optional[float]
     throttle: float  # mean over the executed steps
     steer: float
+    source: Optional[str] = None  # EMTS: where the executed child came from (network, an expert's name, primitive)
 
 
 def front_car(env) -> tuple[Optional[float], Optional[float]]:
@@ -65,7 +67,9 @@ def trace_episode(env, agent, seed: int) -> dict[str, Any]:
     def record(env, action) -> None:
         a = np.asarray(action).reshape(-1, 2)
         gap, front_kmh = front_car(env)
-        decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()), float(a[:, 1].mean())))
+        source = agent.chosen_source() if hasattr(agent, "chosen_source") else None
+        decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()),
+                                  float(a[:, 1].mean()), source))
 
     r = run_episode(env, agent, seed, on_decision=record)
     end = "success" if r.success else "crash" if r.crash else "out_of_road" if r.out_of_road else "timeout"
@@ -79,6 +83,8 @@ def summarize_traces(episodes: list[dict]) -> dict[str, Any]:
     n = sum(len(e["decisions"]) for e in episodes)
     stalls = sum(is_stall(Decision(**d)) for e in episodes for d in e["decisions"])
     ends = [e["end"] for e in episodes]
+    sources = [d.get("source") for e in episodes for d in e["decisions"] if d.get("source") is not None]
     return {"episodes": len(episodes), "decisions": n, "stall_share": stalls / max(n, 1),
+            "chosen_source_share": {s: sources.count(s) / len(sources) for s in sorted(set(sources))},
             "mean_speed_kmh": float(np.mean([d["speed_kmh"] for e in episodes for d in e["decisions"]])) if n else 0.0,
             "ends": {k: ends.count(k) for k in ("success", "crash", "out_of_road", "timeout")}}

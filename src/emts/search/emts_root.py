@@ -37,6 +37,17 @@ from emts.search.priors import (
 # target mean throttle of each primitive in the order they fill the last slots: hard brake, hold, brake, accelerate
 TARGET_THROTTLES = (-0.8, 0.0, -0.4, 0.5)
 PRIMITIVE_SOURCE = -2  # ``source`` of a primitive child (-1 = network sample, n >= 0 = expert n)
+NETWORK_SOURCE = -1
+
+
+def source_names(source, expert_names) -> list[str]:
+    """``source [K]`` of root children -> a name per child: ``network`` (a draw from f), the
+    expert's name (its intention, or a draw from its density) or ``primitive``."""
+    names = list(expert_names)
+    return ["network" if s == NETWORK_SOURCE else "primitive" if s == PRIMITIVE_SOURCE else names[int(s)]
+            for s in np.asarray(source).reshape(-1).tolist()]
+
+
 LATENT_CLIP = 1.0 - 1e-6  # an expert latent as a child stays inside the box, where atanh is finite
 
 

@@ -55,6 +55,7 @@ class Plan(NamedTuple):
     expert_latents: np.ndarray | None  # [B, N, d] float32 (EMTS)
     root_q: np.ndarray | None = None  # [B, K] float64: Q of each root child (0 where unvisited; emts.load_agent explain())
     improved_policy: np.ndarray | None = None  # [B, K] float64: the Gumbel root's softmax(log P + sigma(Q)) (policy target)
+    source: np.ndarray | None = None  # [B, K] int (EMTS): where each child came from (emts.search.emts_root.source_names)
 
 
 class Actor:
@@ -116,7 +117,7 @@ class Actor:
                     root_value=res.root_value.astype(np.float32), network_value=out.value.numpy().astype(np.float32),
                     children=res.children_actions, visits=res.visit_counts, valid=res.root_valid,
                     log_p_me=kids.log_p_me, expert_latents=kids.expert_latents, root_q=res.root_q,
-                    improved_policy=res.improved_policy)
+                    improved_policy=res.improved_policy, source=kids.source)
 
     def value_of(self, obs: Observation) -> np.ndarray:
         """The network's value [B] of B observations (bootstrap of cut episodes)."""

@@ -67,6 +67,7 @@ class TrainedAgent:
         self.params = params
         self.name = name
         self.decision_steps = decision_steps
+        self.last_plan = None  # the Plan of the last act() (emts trace reads where its child came from)
 
     def reset(self, env, seed: int) -> None:
         self.actor.rng = np.random.default_rng(seed)  # same seed -> same episode
@@ -80,7 +81,19 @@ class TrainedAgent:
 
         progress = current_progress(env)[None] if self.actor.net.config.progress_input else None
         plan = self.actor.plan(batched(np.asarray(obs)[None], [current_speed(env)], progress), self.params)
+        self.last_plan = plan
         return plan.env_actions[0]
+
+    def chosen_source(self) -> str | None:
+        """Where the last decision's child came from: ``network``, an expert's name or
+        ``primitive`` (EMTS); None for the baselines or before the first decision."""
+        plan = self.last_plan
+        if plan is None or plan.source is None:
+            return None
+        from emts.search.emts_root import source_names
+
+        return source_names(plan.source[0, int(plan.child_index[0]):int(plan.child_index[0]) + 1],
+                            getattr(getattr(self.actor.adapter, "experts", None), "names", None) or ())[0]
 
 
 AGENT_OVERRIDE_SECTIONS = ("search", "experts")
