@@ -7,10 +7,11 @@ objects it hit (also in the lane localisation and the collision callback), and e
 vehicle's ``after_step``, which also computes the navigation vector and the step statistics that
 only an agent's observation and ``info`` read; and ``wrap_to_pi`` on numpy scalars, which the
 circular lanes' local coordinates call five times per vehicle and lane. :func:`install` replaces
-those functions with versions that compute the same values (the same arithmetic and the same contact tests in the same
-order, fewer repeated look-ups) and skip the statistics nobody reads for traffic. ``tests/test_envs_speedups.py``
-checks that every vehicle's position, heading and speed stay bit-identical over a few hundred
-steps of the paper highway and the intersection, with and without them.
+those functions with versions that compute the same values (the same arithmetic and the same
+contact tests in the same order, fewer repeated look-ups) and skip the statistics nobody reads
+for traffic. ``tests/test_envs_speedups.py`` checks that every vehicle's position, heading and
+speed stay bit-identical over a few hundred steps of the paper highway and the intersection,
+with and without them.
 
 Installed by :class:`emts.envs.scenarios.DrivingEnv` before it builds MetaDrive (every process
 that drives: self-play and evaluation workers, the experts, the tests); :func:`uninstall` puts the

@@ -92,8 +92,8 @@ class TrainedAgent:
             return None
         from emts.search.emts_root import source_names
 
-        return source_names(plan.source[0, int(plan.child_index[0]):int(plan.child_index[0]) + 1],
-                            getattr(getattr(self.actor.adapter, "experts", None), "names", None) or ())[0]
+        names = getattr(getattr(self.actor.adapter, "experts", None), "names", None) or ()
+        return source_names(plan.source[0], names)[int(plan.child_index[0])]
 
 
 AGENT_OVERRIDE_SECTIONS = ("search", "experts")
