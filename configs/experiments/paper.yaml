@@ -53,7 +53,7 @@ algorithms:
   # `--max-hours` does not start a cell from 0 with less time left (runs/ may not outlive the period)
   emts:
     env_steps_per_decision: 10   # one 1 s skill of 10 env steps per decision
-    hours_per_cell: 2.5
+    hours_per_cell: 3.5
     seeds: [0, 1, 2]
     settings:
       experts:                   # the expert schedules decay over the cell's budget
@@ -68,6 +68,10 @@ algorithms:
       # f's spread floor: without it f collapses onto the expert latents it is trained towards
       # (docs/journal/2026-12-17-expert-children.md)
       network: {log_std_min: -1.5}
+      # MuZero Reanalyse of half of each batch with the current network: completion 0.90-0.93 at
+      # 20-30 k on the paper highway against 0.76-0.77 without (one seed; EMTS only, the
+      # baselines train without it; docs/journal/2026-12-18-consistency-and-reanalyse.md)
+      targets: {reanalyse_fraction: 0.5}
       # Gumbel MuZero's root over 8 of the K children, the same 100 simulations (ahead of pUCT on
       # the paper highway and roundabout: docs/journal/2026-12-17-gumbel-root-100-simulations.md);
       # sigma(q)'s scale ramps 0.01 -> 0.1 over the budget so the young model's Q does not pull f
