@@ -191,7 +191,7 @@ class Runner:
             run_dir.rename(moved)
         self.log(f"{cell.id}: the grid now sets {', '.join(st.config_changed[:3])}"
                  f"{' ...' if len(st.config_changed) > 3 else ''} differently; training it again from 0 "
-                 f"(results kept in {kept}, run moved to {moved})")
+                 f"(results kept in {kept}, {f'run moved to {moved}' if moved else 'no run directory to move'})")
 
     def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
         from emts.utils.run_info import git_commit
