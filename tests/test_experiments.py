@@ -538,6 +538,7 @@ def test_a_changed_grid_blocks_resuming_and_rerun_changed_trains_the_cell_again(
     assert main(["experiment", "run", str(grids["lr_longer"]), "--rerun-changed", *folders]) == 0
     err = capsys.readouterr().err
     assert "training it again from 0" in err and "training 0 -> 1000" in err, err
+    assert "run moved to " in err and "seed0.superseded1" in err, err
     res = tmp_path / "results" / "toy" / "emts" / "seed0"
     assert json.loads((res / "superseded" / "1" / "config.json").read_text())["learner"]["lr"] == pytest.approx(1e-3)
     assert json.loads((res / "config.json").read_text())["learner"]["lr"] == pytest.approx(2e-3)

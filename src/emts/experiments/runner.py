@@ -185,13 +185,14 @@ class Runner:
         SEED.superseded<k>, so it trains again from 0 under the grid's present settings."""
         kept = supersede_results(cell, self.layout)
         run_dir = self.layout.run_dir(cell)
-        moved = None
+        run_note = "no run directory to move"
         if run_dir.exists():
             moved = first_free(lambda k: run_dir.with_name(f"{run_dir.name}.superseded{k}"))
             run_dir.rename(moved)
+            run_note = f"run moved to {moved}"
         self.log(f"{cell.id}: the grid now sets {', '.join(st.config_changed[:3])}"
                  f"{' ...' if len(st.config_changed) > 3 else ''} differently; training it again from 0 "
-                 f"(results kept in {kept}, {f'run moved to {moved}' if moved else 'no run directory to move'})")
+                 f"(results kept in {kept}, {run_note})")
 
     def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
         from emts.utils.run_info import git_commit
