@@ -236,11 +236,12 @@ def ray_cluster():
 def test_ray_cluster_two_actors_learn_the_toy_task_through_an_actor_kill(tmp_path, ray_cluster):
     """`ray start --head`, then `emts train --backend ray --ray.address`: two Ray actors train the
     toy task (greedy success from < 0.5 to 1.0); one actor's process is SIGKILLed mid-run; the run
-    finishes with the restart counted and its env-step counter intact."""
+    finishes with the restart counted and its env-step counter intact. 24 000 env steps, not 16 000:
+    one CI run ended below 0.85 at 16 k (five runs alone at 24 k all ended at 0.97 or 1.0)."""
     address, env = ray_cluster
     run = tmp_path / "run"
     p = subprocess.Popen([*EMTS, "train", "--scenario", "toy", "--out", str(run), "--backend", "ray",
-                          "--ray.address", address, "--ray.actors", "2", "--selfplay.workers", "8", "--env-steps", "16000",
+                          "--ray.address", address, "--ray.actors", "2", "--selfplay.workers", "8", "--env-steps", "24000",
                           "--checkpoint.every_env_steps", "2000", "--log.every_decisions", "50",
                           "--log.progress", "false"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          env=dict(env, PYTHONUNBUFFERED="1"))
@@ -258,10 +259,10 @@ def test_ray_cluster_two_actors_learn_the_toy_task_through_an_actor_kill(tmp_pat
     assert p.returncode == 0, err.decode()[-3000:]
     st = _latest_state(run)
     c = st["counters"]
-    assert c["actor_restarts"] >= 1 and c["env_steps"] >= 16000 and c["env_steps"] > before
+    assert c["actor_restarts"] >= 1 and c["env_steps"] >= 24000 and c["env_steps"] > before
     assert json.loads((run / "actors.json").read_text())["pids"][1] != pid
     evals = st["evals"]
-    assert _learned(evals), evals
+    assert _learned(evals), [(e["env_steps"], e["success_rate"]) for e in evals]
     rows = _train_rows(run)
     steps = [int(float(r["env_steps"])) for r in rows]
     assert steps == sorted(steps) and int(rows[-1]["actor_restarts"]) >= 1
