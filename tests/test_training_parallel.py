@@ -236,8 +236,8 @@ def ray_cluster():
 def test_ray_cluster_two_actors_learn_the_toy_task_through_an_actor_kill(tmp_path, ray_cluster):
     """`ray start --head`, then `emts train --backend ray --ray.address`: two Ray actors train the
     toy task (greedy success from < 0.5 to 1.0); one actor's process is SIGKILLed mid-run; the run
-    finishes with the restart counted and its env-step counter intact. 24 000 env steps, not 16 000:
-    one CI run ended below 0.85 at 16 k (five runs alone at 24 k all ended at 0.97 or 1.0)."""
+    finishes with the restart counted and its env-step counter intact. 24 000 env steps: Ray runs
+    depend on timing, and at 16 000 some end just short of 0.85."""
     address, env = ray_cluster
     run = tmp_path / "run"
     p = subprocess.Popen([*EMTS, "train", "--scenario", "toy", "--out", str(run), "--backend", "ray",
