@@ -114,6 +114,26 @@ def test_baselines_train_on_the_toy_task(tmp_path, algo):
     assert r.decisions == r.steps  # per-step actions
 
 
+def test_the_trainer_keeps_the_network_of_its_best_evaluation(tmp_path):
+    """RUN/best/ holds the checkpoint taken right after the best evaluation (success, then
+    completion, then the later one), whatever came after it: the trainer writes it itself, so no
+    evaluation is missed between two looks of a watcher (a 1-s poll once missed a toy cell's best)."""
+    from emts.networks.muzero import MuZeroNet
+    from emts.training.best import BEST_DIR, eval_key
+    from emts.training.trainer import train
+
+    res = train(toy_config(env_steps=2400, eval={"episodes": 4, "every_env_steps": 400},
+                           checkpoint={"every_env_steps": 100, "keep": 100}, backend="serial"), tmp_path / "run")
+    assert len(res.evals) >= 6
+    best = max(res.evals, key=eval_key)
+    kept = json.loads((tmp_path / "run" / BEST_DIR / "state.json").read_text())
+    assert kept["evals"] == [json.loads(json.dumps(best))] and kept["counters"]["env_steps"] == best["env_steps"]
+    source = tmp_path / "run" / "checkpoints" / kept["checkpoint"]
+    assert json.loads((source / "state.json").read_text())["counters"]["env_steps"] == best["env_steps"]
+    assert (tmp_path / "run" / BEST_DIR / "model.safetensors").read_bytes() == (source / "model.safetensors").read_bytes()
+    MuZeroNet.load(tmp_path / "run" / BEST_DIR / "model.safetensors")
+
+
 def _latest_state(run: Path) -> dict | None:
     ptr = run / "checkpoints" / "latest.json"
     if not ptr.is_file():

@@ -6,10 +6,9 @@ Ctrl-C (write a checkpoint, close its workers, exit); a trainer still alive afte
 ``grace_s`` is killed and resumes from its previous checkpoint next time. The trainer gets
 SIGTERM too if the runner itself dies (Linux PR_SET_PDEATHSIG), so no orphan keeps training.
 
-While a cell trains the runner watches its checkpoints: each checkpoint written right after an
-evaluation that beats the best so far is copied (network + the state the agent loader reads) to
-``RUN/best/``, the network ``emts experiment ship`` puts in the package; and every new checkpoint
-re-exports the cell's results, so the committed curve of a partial cell is never older than its
+The trainer itself keeps ``RUN/best/``, the network of its best evaluation so far, which
+``emts experiment ship`` puts in the package. While a cell trains the runner watches its
+checkpoints: every new checkpoint re-exports the cell's results, so the committed curve of a partial cell is never older than its
 last checkpoint (a machine can be replaced in the middle of a cell, before the runner's own end).
 """
 
@@ -28,9 +27,9 @@ from emts.errors import UserError
 from emts.experiments.export import export_cell, first_free, supersede_results
 from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, final_env, train_config
 from emts.experiments.state import Layout, cell_state, checkpoint_state, final_path
+from emts.training.best import BEST_DIR, update_best
 from emts.utils.io import atomic_write_json, atomic_write_text
 
-BEST_DIR = "best"
 POLL_S = 1.0  # s between looks at the trainer: its checkpoints, the deadline
 
 
@@ -49,51 +48,6 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
-
-
-def _eval_key(row: dict) -> tuple:
-    return float(row.get("success_rate", 0)), float(row.get("completion_rate", 0)), float(row["env_steps"])
-
-
-def update_best(run_dir: Path) -> dict | None:
-    """Copy the latest checkpoint to RUN/best/ if it was taken right after an evaluation that
-    beats RUN/best/'s; returns the best evaluation so far."""
-    from emts.training.checkpoint import latest_checkpoint
-
-    best_dir = run_dir / BEST_DIR
-    best = None
-    if (best_dir / "state.json").is_file():
-        try:
-            best = json.loads((best_dir / "state.json").read_text())["evals"][-1]
-        except (ValueError, KeyError, IndexError):
-            best = None
-    try:
-        ckpt = latest_checkpoint(run_dir)
-        st = json.loads((ckpt / "state.json").read_text()) if ckpt is not None else None
-    except (UserError, OSError, ValueError):
-        return best
-    if not st or not st.get("evals"):
-        return best
-    last = st["evals"][-1]
-    if last["env_steps"] != st["counters"]["env_steps"] or (best is not None and _eval_key(last) <= _eval_key(best)):
-        return best
-    tmp = run_dir / f".{BEST_DIR}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
-        shutil.copy2(ckpt / "model.safetensors", tmp / "model.safetensors")
-    except OSError:  # the trainer pruned this checkpoint meanwhile; the next poll sees a newer one
-        shutil.rmtree(tmp, ignore_errors=True)
-        return best
-    atomic_write_json(tmp / "state.json", {"config": st["config"], "counters": st["counters"], "evals": [last],
-                                           "checkpoint": ckpt.name})
-    old = run_dir / f".{BEST_DIR}.old"
-    shutil.rmtree(old, ignore_errors=True)
-    if best_dir.exists():
-        best_dir.rename(old)
-    tmp.rename(best_dir)
-    shutil.rmtree(old, ignore_errors=True)
-    return last
 
 
 def _latest_checkpoint_name(run_dir: Path) -> str | None:
@@ -324,7 +278,6 @@ class Runner:
                     return rc, why or ("finished" if rc == 0 else "failed")
                 except subprocess.TimeoutExpired:
                     pass
-                update_best(run_dir)
                 latest = _latest_checkpoint_name(run_dir)
                 if on_checkpoint is not None and latest != seen:
                     seen = latest

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from emts.errors import UserError
 from emts.experiments.grid import Grid
-from emts.experiments.runner import BEST_DIR, _eval_key
 from emts.experiments.state import Layout
+from emts.training.best import BEST_DIR, eval_key as _eval_key
 from emts.utils.io import atomic_path, atomic_write_json
 
 AGENT_FORMAT = 1

@@ -32,6 +32,7 @@ from emts.errors import UserError
 from emts.training import build
 from emts.training.actor import ActParams, Actor, search_settings
 from emts.training.algorithms import algorithm_of
+from emts.training.best import update_best
 from emts.training.checkpoint import (
     RunRandomness,
     drop_interrupted_checkpoints,
@@ -282,6 +283,8 @@ class Trainer:
                         self.replay, self.store, self.cfg.checkpoint.keep, searches=self.reanalyse_actor is not None)
         c.last_ckpt_steps = c.env_steps
         self._ckpt_time = time.perf_counter()
+        if self.evals and self.evals[-1]["env_steps"] == c.env_steps:  # right after an evaluation
+            update_best(self.run_dir, path)
         return path
 
     def component_names(self) -> dict:
