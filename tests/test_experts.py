@@ -1,5 +1,6 @@
 """Experts: demonstration datasets, intention encoders, densities (fast; short real MetaDrive runs)."""
 
+import re
 import json
 from pathlib import Path
 
@@ -415,3 +416,65 @@ def test_mixed_control_collection_on_metadrive(tmp_path):
     with pytest.raises(UserError):
         collect(CollectRequest("expert-cruise", cfg, 2, tmp_path / "z", seed=11, learner="no/such.safetensors"),
                 progress=False)
+
+
+# -- noise injection (DART) --------------------------------------------------------------------
+@pytest.mark.parametrize("std,corr", [((0.2, 0.05), 0.9), ((0.1, 0.1), 0.0)])
+def test_noise_injection_is_a_stationary_ar1_process_around_the_experts_action(std, corr):
+    """Executed = expert + n_t with n_t stationary AR(1): std per channel, lag-1 correlation `corr`;
+    the label is the expert's own action."""
+    from emts.experts.dataset import NoisyExpertDriver
+
+    expert = _Const("expert-x", [0.3, 0.0])
+    d = NoisyExpertDriver(expert, std, corr)
+    d.reset(None, 5)
+    n = np.array([d.act(None, None) - [0.3, 0.0] for _ in range(40_000)])  # no clipping at these levels (5 sigma)
+    assert d.name == "expert-x" and expert.calls == 40_000
+    np.testing.assert_array_equal(d.expert_action, [0.3, 0.0])
+    np.testing.assert_allclose(n.std(0), std, rtol=0.06)
+    lag1 = [np.corrcoef(n[1:, k], n[:-1, k])[0, 1] for k in range(2)]
+    np.testing.assert_allclose(lag1, [corr, corr], atol=0.03)
+    assert abs(n.mean(0)).max() < 0.03
+    d.reset(None, 5)
+    again = np.array([d.act(None, None) - [0.3, 0.0] for _ in range(100)])
+    np.testing.assert_array_equal(again, n[:100])  # seeded per episode
+
+
+def test_noise_injected_windows_are_labelled_with_the_experts_actions():
+    from emts.experts.train import episode_windows
+
+    ep = _fake_episode(L=40)
+    ep["expert_actions"] = (ep["actions"] * 0.5).astype(np.float32)
+    _, _, acts, starts = episode_windows(ep, 10, 2)
+    assert len(starts) == 16
+    for a, t in zip(acts, starts):
+        np.testing.assert_array_equal(a, ep["expert_actions"][t:t + 10])
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        back = read_episode(write_episode(d, ep))
+    np.testing.assert_array_equal(back["expert_actions"], ep["expert_actions"])
+
+
+def test_noise_injected_collection_on_metadrive(tmp_path, capsys):
+    """Real MetaDrive: the expert drives with noise; the record keeps its own actions apart."""
+    from emts.cli import main
+    from emts.envs.config import EnvConfig
+
+    cfg = EnvConfig(scenario="highway", time_limit=80)
+    root = tmp_path / "dart"
+    m = collect(CollectRequest("expert-cruise", cfg, 1, root, seed=3, action_noise=(0.2, 0.05), noise_corr=0.9),
+                progress=False)
+    assert m["complete"] and m["action_noise"] == {"std": [0.2, 0.05], "corr": 0.9}
+    ep = read_episode(episode_path(root, 3))
+    gap = ep["actions"] - ep["expert_actions"]
+    assert ep["length"] > 40 and 0.05 < np.abs(gap[:, 0]).mean() < 0.4 and np.abs(gap[:, 1]).mean() > 0.01
+    np.testing.assert_allclose(m["episodes"][0]["noise_rms"], np.sqrt((gap ** 2).mean(0)), rtol=1e-5)
+    with pytest.raises(UserError, match="another action_noise"):
+        collect(CollectRequest("expert-cruise", cfg, 1, root, seed=3), progress=False)
+    for bad, needle in (("0.2", "THROTTLE,STEER"), ("0.2,2", "in \\[0, 1\\]")):
+        assert main(["experts", "collect", "--expert", "expert-cruise", "--scenario", "highway", "--episodes", "1",
+                     "--action-noise", bad, "--out", str(tmp_path / "bad")]) != 0
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and re.search(needle, err), err
+    assert not (tmp_path / "bad").exists()

@@ -11,6 +11,18 @@ def _env_config(args):
     return load_env_config(args, args.scenario)
 
 
+def _noise_std(text: str | None) -> tuple[float, float] | None:
+    from emts.errors import UserError
+
+    if text is None:
+        return None
+    try:
+        thr, steer = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UserError(f"--action-noise takes THROTTLE,STEER (two numbers), got {text!r}") from None
+    return thr, steer
+
+
 def cmd_collect(args) -> int:
     from emts.errors import UserError
     from emts.experts.dataset import CollectRequest, collect
@@ -18,7 +30,8 @@ def cmd_collect(args) -> int:
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
     req = CollectRequest(args.expert, _env_config(args), args.episodes, Path(args.out), args.seed, args.workers,
-                         args.learner, args.expert_share, args.takeover_steps)
+                         args.learner, args.expert_share, args.takeover_steps, _noise_std(args.action_noise),
+                         args.noise_corr)
     manifest = collect(req)
     s = manifest["summary"]
     print(f"{manifest['expert']} on {manifest['scenario']}: {s['episodes']}/{args.episodes} episodes, {s['steps']} steps, "
@@ -152,6 +165,11 @@ def register(sub) -> None:
     c.add_argument("--expert-share", type=float, default=0.5,
                    help="mixed control: chance that the expert takes over at each learner decision")
     c.add_argument("--takeover-steps", type=int, default=20, help="mixed control: steps the expert drives once it takes over")
+    c.add_argument("--action-noise", default=None, metavar="THROTTLE,STEER",
+                   help="noise injection (DART): the expert drives with AR(1) Gaussian noise of these standard "
+                        "deviations on its executed actions; its own actions are the labels")
+    c.add_argument("--noise-corr", type=float, default=0.9,
+                   help="noise injection: the noise's correlation from one 0.1 s step to the next")
     c.add_argument("--format", choices=("npz", "minari"), default="npz",
                    help="minari: also write the dataset as a Minari dataset under DIR/minari/ (emts experts export; "
                         "a rerun replaces that copy)")

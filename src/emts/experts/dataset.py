@@ -22,6 +22,8 @@ key                    dtype, shape                meaning
 ``road``               str [L]                     road id after step t (lane changes = index changes on one road)
 ``heading_rad``        float32 [L]                 (optional) ego world heading when ``obs[t]`` was seen
 ``expert_control``     bool [L]                    (optional, mixed-control datasets) the expert drove step t
+``expert_actions``     float32 [L, 2]              (optional, noise-injected datasets) the expert's own action at
+                                                   step t, before the noise; the training label
 ``final_obs``, ...     uint8 [5, 84, 84], float32  (optional) observation, speed and heading after the last step
 ``seed`` ... scalars   0-d arrays                  see :data:`OUTCOME_KEYS`
 =====================  ==========================  =============================================
@@ -38,6 +40,13 @@ skill (T steps, open loop, as EMTS acts). ``expert_control`` marks the expert's 
 windows driven by the expert throughout are training windows (:mod:`emts.experts.train`), so an
 encoder learns what its expert does *from the states the encoder itself reaches*. The expert
 policy sees every step (its lane and timers stay in sync while the learner drives).
+
+**Noise injection (DART, Laskey et al. 2017).** With ``action_noise`` (``--action-noise
+THROTTLE,STEER``) the expert drives every step, but each executed action carries Gaussian noise,
+correlated over time (AR(1), ``noise_corr`` per 0.1 s step) so that small heading and speed
+errors build up as an open-loop skill's do; ``expert_actions`` records what the expert asked for,
+the label of every window. An encoder so learns how its expert *recovers* from the small errors it
+will make itself, without an encoder in the loop.
 """
 
 from __future__ import annotations
@@ -61,7 +70,8 @@ DEMO_ROOT = Path("runs/experts/data")  # where training looks for `emts experts 
 EPISODE_DIR = "episodes"
 OUTCOME_KEYS = ("seed", "success", "crash", "out_of_road", "timeout", "route_completion", "length", "episode_return",
                 "route_length_m", "distance_m", "time_limit", "task", "expert", "scenario")
-OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ())}
+OPTIONAL_ARRAY_KEYS = {"heading_rad": (np.float32, ()), "expert_control": (np.bool_, ()),
+                       "expert_actions": (np.float32, (2,))}
 # (optional, per episode) the state after the last step: Minari's observations include it (emts.experts.minari_io)
 FINAL_KEYS = {"final_obs": (np.uint8, (5, 84, 84)), "final_speed_mps": (np.float32, ()), "final_heading_rad": (np.float32, ())}
 ARRAY_KEYS = {"obs": (np.uint8, (5, 84, 84)), "actions": (np.float32, (2,)), "rewards": (np.float32, ()),
@@ -124,6 +134,31 @@ class MixedControlDriver:
         return self.queue.pop(0)
 
 
+class NoisyExpertDriver:
+    """The expert with AR(1) Gaussian noise on its executed actions (see "Noise injection" above).
+
+    ``expert_action`` is the expert's own action of the last :meth:`act` (the label)."""
+
+    def __init__(self, expert, noise_std: tuple[float, float], noise_corr: float):
+        self.expert, self.name = expert, expert.name
+        self.std = np.asarray(noise_std, np.float64).reshape(2)
+        self.corr = float(noise_corr)
+        self.rng = np.random.default_rng(0)
+        self.noise = np.zeros(2)
+        self.expert_action = np.zeros(2)
+
+    def reset(self, env, seed: int) -> None:
+        self.expert.reset(env, seed)
+        self.rng = np.random.default_rng([int(seed), 11])
+        self.noise = self.rng.normal(0.0, 1.0, 2) * self.std  # stationary from the first step
+
+    def act(self, obs, env) -> np.ndarray:
+        self.expert_action = np.clip(np.asarray(self.expert.act(obs, env), np.float64).reshape(2), -1.0, 1.0)
+        a = self.expert_action + self.noise
+        self.noise = self.corr * self.noise + np.sqrt(1.0 - self.corr ** 2) * self.rng.normal(0.0, 1.0, 2) * self.std
+        return np.clip(a, -1.0, 1.0)
+
+
 def record_episode(env, driver, seed: int) -> dict[str, Any]:
     """Drive one episode with ``driver``; returns the episode's arrays and outcome (see module doc)."""
     from emts.experts.metrics import measure_step
@@ -133,11 +168,14 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
     speed = float(info["speed_mps"])
     frames, actions, rewards, speeds, fronts, lanes, roads, headings = [], [], [], [], [], [], [], []
     control: list[bool] = []
-    mixed = isinstance(driver, MixedControlDriver)
+    labels: list[np.ndarray] = []
+    mixed, noisy = isinstance(driver, MixedControlDriver), isinstance(driver, NoisyExpertDriver)
     while True:
         a = np.clip(np.asarray(driver.act(obs, env), dtype=np.float64).reshape(2), -1.0, 1.0)
         if mixed:
             control.append(driver.expert_in_control)
+        if noisy:
+            labels.append(driver.expert_action)
         frames.append(obs)
         headings.append(float(env.vehicle.heading_theta))
         actions.append(a)
@@ -155,6 +193,8 @@ def record_episode(env, driver, seed: int) -> dict[str, Any]:
     dones = np.zeros(n, bool)
     dones[-1] = True
     extra = {"expert_control": np.asarray(control, bool)} if mixed else {}
+    if noisy:
+        extra["expert_actions"] = np.asarray(labels, np.float32)
     return {
         **extra,
         "obs": np.stack(frames).astype(np.uint8),
@@ -259,6 +299,8 @@ def episode_meta(ep: dict[str, Any]) -> dict[str, Any]:
     meta["file"] = f"{EPISODE_DIR}/{int(ep['seed'])}.npz"
     if "expert_control" in ep:
         meta["expert_step_share"] = float(np.mean(ep["expert_control"]))
+    if "expert_actions" in ep:  # how far the executed actions strayed from the expert's
+        meta["noise_rms"] = [float(v) for v in np.sqrt(np.mean((ep["actions"] - ep["expert_actions"]) ** 2, 0))]
     lc = count_lane_changes(ep["lane_index"], ep["road"])
     meta["style"] = style_summary(ep["speed_mps"], ep["front_dist_m"], lc, float(ep["distance_m"]))
     return meta
@@ -325,6 +367,8 @@ class CollectRequest:
     learner: str | None = None  # mixed control: an encoder checkpoint or shipped expert name
     expert_share: float = 0.5  # mixed control: chance that the expert takes over at a learner decision
     takeover_steps: int = 20  # mixed control: steps the expert drives once it takes over
+    action_noise: tuple[float, float] | None = None  # noise injection: std of [throttle, steer] noise
+    noise_corr: float = 0.9  # noise injection: AR(1) correlation per 0.1 s step
 
     @property
     def mixed(self) -> dict[str, Any] | None:
@@ -332,11 +376,19 @@ class CollectRequest:
             return None
         return {"learner": self.learner, "expert_share": self.expert_share, "takeover_steps": self.takeover_steps}
 
+    @property
+    def noise(self) -> dict[str, Any] | None:
+        if self.action_noise is None:
+            return None
+        return {"std": [float(v) for v in self.action_noise], "corr": float(self.noise_corr)}
 
-def make_collect_driver(expert: str, mixed: dict[str, Any] | None):
+
+def make_collect_driver(expert: str, mixed: dict[str, Any] | None, noise: dict[str, Any] | None = None):
     from emts.experts.drivers import make_driver
 
     driver = make_driver(expert)
+    if noise is not None:
+        return NoisyExpertDriver(driver, tuple(noise["std"]), noise["corr"])
     if mixed is None:
         return driver
     from emts.experts.encoder_agent import EncoderAgent
@@ -357,10 +409,11 @@ def dataset_seeds(req: CollectRequest) -> list[int]:
 _WORKER_DRIVERS: dict[str, Any] = {}
 
 
-def _collect_in_worker(env, expert: str, seed: int, root: str, mixed: dict[str, Any] | None = None) -> dict[str, Any]:
-    key = json.dumps([expert, mixed], sort_keys=True)
+def _collect_in_worker(env, expert: str, seed: int, root: str, mixed: dict[str, Any] | None = None,
+                       noise: dict[str, Any] | None = None) -> dict[str, Any]:
+    key = json.dumps([expert, mixed, noise], sort_keys=True)
     if key not in _WORKER_DRIVERS:  # an encoder loads once per worker, not once per episode
-        _WORKER_DRIVERS[key] = make_collect_driver(expert, mixed)
+        _WORKER_DRIVERS[key] = make_collect_driver(expert, mixed, noise)
     ep = record_episode(env, _WORKER_DRIVERS[key], seed)
     write_episode(root, ep)
     return episode_meta(ep)
@@ -377,7 +430,7 @@ def build_manifest(root: Path, req: CollectRequest, seeds: list[int], metas: dic
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "expert": req.expert, "scenario": req.env.scenario,
         "env_config": to_dict(req.env), "seed_start": req.seed, "episodes_requested": req.episodes,
-        "mixed_control": req.mixed,
+        "mixed_control": req.mixed, "action_noise": req.noise,
         "complete": n == len(seeds), "missing_seeds": [s for s in seeds if s not in metas],
         "summary": {"episodes": n, "steps": int(sum(e["length"] for e in eps)), "success_rate": mean("success"),
                     "crash_rate": mean("crash"), "out_of_road_rate": mean("out_of_road"), "timeout_rate": mean("timeout"),
@@ -397,9 +450,9 @@ def _check_existing_manifest(root: Path, req: CollectRequest) -> None:
     except (OSError, ValueError):
         return  # rebuilt from the files below
     want = {"expert": req.expert, "scenario": req.env.scenario, "env_config": json.loads(json.dumps(to_dict(req.env))),
-            "mixed_control": req.mixed}
+            "mixed_control": req.mixed, "action_noise": req.noise}
     for k, v in want.items():
-        if old.get(k) != v and not (k == "mixed_control" and v is None and k not in old):
+        if old.get(k) != v and not (k in ("mixed_control", "action_noise") and v is None and k not in old):
             raise UserError(f"{root} already holds a dataset with another {k} ({old.get(k)!r} vs {v!r}); "
                             "use another --out directory")
 
@@ -418,6 +471,13 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
         if req.takeover_steps < 1:
             raise UserError(f"--takeover-steps must be at least 1, got {req.takeover_steps}")
         make_collect_driver(req.expert, req.mixed)  # fail fast on a missing or unreadable learner
+    if req.action_noise is not None:
+        if req.learner is not None:
+            raise UserError("--action-noise and --learner are two ways of leaving the expert's states; use one")
+        if len(req.action_noise) != 2 or min(req.action_noise) < 0 or max(req.action_noise) > 1:
+            raise UserError(f"--action-noise takes THROTTLE,STEER standard deviations in [0, 1], got {req.action_noise}")
+        if not 0.0 <= req.noise_corr < 1.0:
+            raise UserError(f"--noise-corr must lie in [0, 1), got {req.noise_corr}")
     root = Path(req.out)
     seeds = dataset_seeds(req)
     _check_existing_manifest(root, req)
@@ -430,7 +490,8 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             try:
                 ep = read_episode(p)
                 if ep["expert"] != req.expert or ep["scenario"] != req.env.scenario or \
-                        ("expert_control" in ep) != (req.learner is not None):
+                        ("expert_control" in ep) != (req.learner is not None) or \
+                        ("expert_actions" in ep) != (req.action_noise is not None):
                     raise UserError("another expert, scenario or control mode")
                 metas[s] = episode_meta(ep)
                 continue
@@ -456,7 +517,7 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             env = make_env(req.env.scenario, config=req.env)
             try:
                 for s in todo:
-                    done(_collect_in_worker(env, req.expert, s, str(root), req.mixed))
+                    done(_collect_in_worker(env, req.expert, s, str(root), req.mixed, req.noise))
             finally:
                 env.close()
         elif todo:
@@ -466,7 +527,7 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             from emts.envs.vector import ProcessVectorEnv
 
             with ProcessVectorEnv(partial(make_env, req.env.scenario, req.env), min(req.workers, len(todo))) as venv:
-                for k, ok, res in venv.map_unordered(_collect_in_worker, [(req.expert, s, str(root), req.mixed) for s in todo]):
+                for k, ok, res in venv.map_unordered(_collect_in_worker, [(req.expert, s, str(root), req.mixed, req.noise) for s in todo]):
                     if ok:
                         done(res)
                     else:

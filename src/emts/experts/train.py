@@ -69,7 +69,8 @@ def is_validation(scenario: str, seed: int, share: float) -> bool:
 
 def episode_windows(ep: dict, T: int, stride: int, failure_drop_steps: int = 0
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Windows of an episode; in a mixed-control episode only those the expert drove throughout.
+    """Windows of an episode; in a mixed-control episode only those the expert drove throughout;
+    in a noise-injected one, labelled with the expert's own actions.
 
     ``failure_drop_steps``: in an episode that ended by a crash or out of road, windows starting
     within that many steps of the end are dropped (what led into the failure is not imitated)."""
@@ -80,7 +81,8 @@ def episode_windows(ep: dict, T: int, stride: int, failure_drop_steps: int = 0
     if "expert_control" in ep and len(starts):
         c = np.concatenate([[0], np.cumsum(np.asarray(ep["expert_control"], np.int64))])
         starts = starts[c[starts + T] - c[starts] == T]
-    acts = np.stack([ep["actions"][t:t + T] for t in starts]) if len(starts) else np.zeros((0, T, 2), np.float32)
+    labels = ep.get("expert_actions", ep["actions"])  # noise-injected data: what the expert asked for
+    acts = np.stack([labels[t:t + T] for t in starts]) if len(starts) else np.zeros((0, T, 2), np.float32)
     return ep["obs"][starts], ep["speed_mps"][starts], acts, starts
 
 
