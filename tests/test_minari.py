@@ -168,3 +168,26 @@ def test_bad_datasets_and_folders_are_one_line_errors(demos, tmp_path, capsys):
     with pytest.raises(UserError, match="final observation"):
         export_minari(old, tmp_path / "old_minari", progress=False)
     assert not (tmp_path / "old_minari" / DATASET_ID).exists()
+
+
+def test_a_noise_injected_dataset_keeps_its_labels_in_the_minari_copy(tmp_path, monkeypatch):
+    """DART data: the expert's own actions (the labels) travel with the Minari copy, apart from the
+    executed, noisy ones, so an encoder trained from either copy imitates the same targets."""
+    import minari
+
+    from emts.experts.dataset import DemoDataset
+    from emts.experts.demos import load_demonstrations
+
+    out = tmp_path / "dart"
+    r = run_cli("experts", "collect", "--expert", "expert-cruise", "--scenario", "highway", "--episodes", "1",
+                "--out", str(out), "--env.time_limit", "30", "--action-noise", "0.2,0.05", "--format", "minari")
+    assert r.returncode == 0, r.stderr[-3000:]
+    src = DemoDataset.open(out)
+    e = src.load(src.seeds[0])
+    assert np.abs(e["actions"] - e["expert_actions"]).mean() > 0.01
+    back = load_demonstrations(out / "minari").load(src.seeds[0])
+    np.testing.assert_array_equal(back["expert_actions"], e["expert_actions"])
+    np.testing.assert_array_equal(back["actions"], e["actions"])
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / "minari"))
+    ds = minari.load_dataset("emts/highway-expert-cruise-v0")
+    assert ds.storage.metadata["emts"]["action_noise"] == {"std": [0.2, 0.05], "corr": 0.9}

@@ -29,6 +29,8 @@ field                      dtype, shape           meaning
 ``infos["lane_index"]``,   [L+1]                  (entry 0, reset's info: inf, -1, "")
 ``infos["road"]``
 ``infos["expert_control"]``  bool [L+1]           (mixed-control datasets) the expert drove action i
+``infos["expert_actions"]``  float32 [L+1, 2]     (noise-injected datasets) the expert's own action i, the
+                                                  label (``actions`` carry the noise); NaN at entry L
 =========================  =====================  =================================================
 
 Each episode's metadata (``seed`` and the npz outcome scalars: success, crash, route_completion,
@@ -125,6 +127,8 @@ def episode_buffer(ep: dict[str, Any], index: int, latents: np.ndarray):
     }
     if "expert_control" in ep:
         infos["expert_control"] = np.append(ep["expert_control"], False).astype(bool)
+    if "expert_actions" in ep:
+        infos["expert_actions"] = np.concatenate([ep["expert_actions"], np.full((1, 2), np.nan)]).astype(np.float32)
     timeout = bool(ep["timeout"])
     terminations = np.zeros(L, bool)
     truncations = np.zeros(L, bool)
@@ -203,7 +207,8 @@ def export_minari(src: str | Path, out: str | Path, dataset_name: str | None = N
             dataset.storage.update_metadata({"emts": {
                 "format": FORMAT, "format_version": FORMAT_VERSION, "expert": ds.expert, "scenario": ds.scenario,
                 "env_config": ds.manifest["env_config"], "seed_start": ds.manifest.get("seed_start"),
-                "mixed_control": ds.manifest.get("mixed_control"), "source": str(Path(src)),
+                "mixed_control": ds.manifest.get("mixed_control"),
+                "action_noise": ds.manifest.get("action_noise"), "source": str(Path(src)),
                 "decoder_sha": decoder_sha(decoder), "horizon": int(decoder.horizon)}})
         target.parent.mkdir(parents=True, exist_ok=True)
         ns_meta = tmp_root / NAMESPACE / "namespace_metadata.json"
@@ -348,6 +353,8 @@ def episode_from_minari(ep, meta: dict[str, Any], where: Path, arrays: bool = Tr
         })
         if "expert_control" in inf:
             out["expert_control"] = np.asarray(inf["expert_control"][:L], bool)
+        if "expert_actions" in inf:
+            out["expert_actions"] = np.asarray(inf["expert_actions"][:L], np.float32)
         if arrays:
             out["obs"] = obs[:L].astype(np.uint8)
             out["final_obs"] = obs[L].astype(np.uint8)
