@@ -126,6 +126,7 @@ def test_the_trainer_keeps_the_network_of_its_best_evaluation(tmp_path):
                            checkpoint={"every_env_steps": 100, "keep": 100}, backend="serial"), tmp_path / "run")
     assert len(res.evals) >= 6
     best = max(res.evals, key=eval_key)
+    assert best is not res.evals[-1], "the run should go on past its best evaluation (else the test shows nothing)"
     kept = json.loads((tmp_path / "run" / BEST_DIR / "state.json").read_text())
     assert kept["evals"] == [json.loads(json.dumps(best))] and kept["counters"]["env_steps"] == best["env_steps"]
     source = tmp_path / "run" / "checkpoints" / kept["checkpoint"]

@@ -8,8 +8,9 @@ SIGTERM too if the runner itself dies (Linux PR_SET_PDEATHSIG), so no orphan kee
 
 The trainer itself keeps ``RUN/best/``, the network of its best evaluation so far, which
 ``emts experiment ship`` puts in the package. While a cell trains the runner watches its
-checkpoints: every new checkpoint re-exports the cell's results, so the committed curve of a partial cell is never older than its
-last checkpoint (a machine can be replaced in the middle of a cell, before the runner's own end).
+checkpoints: every new checkpoint re-exports the cell's results, so the committed curve of a
+partial cell is never older than its last checkpoint (a machine can be replaced in the middle of
+a cell, before the runner's own end).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from emts.errors import UserError
 from emts.experiments.export import export_cell, first_free, supersede_results
 from emts.experiments.grid import Cell, Grid, cell_yaml, config_json, final_env, train_config
 from emts.experiments.state import Layout, cell_state, checkpoint_state, final_path
-from emts.training.best import BEST_DIR, update_best
+from emts.training.best import BEST_DIR
 from emts.utils.io import atomic_write_json, atomic_write_text
 
 POLL_S = 1.0  # s between looks at the trainer: its checkpoints, the deadline
@@ -159,7 +160,6 @@ class Runner:
             shutil.rmtree(run_dir / BEST_DIR, ignore_errors=True)
         start_steps = max(st.checkpoint_env_steps, 0)
         if st.checkpoint_env_steps >= cell.env_steps and st.checkpoint_evaluated:  # trained, not exported yet
-            update_best(run_dir)
             export_cell(cell, self.layout)
             self.log(f"{tag} {cell.id}: trained before; exported its results")
             self.final_evaluations(cell, tag)
@@ -179,7 +179,6 @@ class Runner:
         started = time.time()
         cmd = train_command(cell, run_dir, resume)
         rc, why = self._supervise(cmd, run_dir, on_checkpoint=lambda: export_cell(cell, self.layout))
-        update_best(run_dir)
         after = cell_state(cell, self.layout)
         session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)), "wall_s": round(time.time() - started, 1),
                    "from_env_steps": start_steps, "to_env_steps": after.checkpoint_env_steps, "exit_code": rc,

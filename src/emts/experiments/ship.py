@@ -23,7 +23,7 @@ from pathlib import Path
 from emts.errors import UserError
 from emts.experiments.grid import Grid
 from emts.experiments.state import Layout
-from emts.training.best import BEST_DIR, eval_key as _eval_key
+from emts.training.best import BEST_DIR, eval_key
 from emts.utils.io import atomic_path, atomic_write_json
 
 AGENT_FORMAT = 1
@@ -79,12 +79,12 @@ def ship_agent(grid: Grid, layout: Layout, scenario: str, algo: str = "emts", ou
     if not cands:
         raise UserError(f"no trained {algo} network for {scenario} under {layout.runs}: train its cells first "
                         f"(`emts experiment run {grid.source} --cells '{scenario}/{algo}/*'`)")
-    ev, src, cell_id, st = max(cands, key=lambda c: _eval_key(c[0]))
+    ev, src, cell_id, st = max(cands, key=lambda c: eval_key(c[0]))
     MuZeroNet.load(src / "model.safetensors")  # a readable network, or a one-line error before anything is written
     out_dir = (Path(out_dir) if out_dir is not None else DEFAULT_AGENTS_DIR) / scenario
     weights, meta = out_dir / "model.safetensors", out_dir / "state.json"
     shipped = _shipped_eval(meta) if weights.is_file() else None
-    if shipped is not None and not replace and _eval_key(shipped)[:2] >= _eval_key(ev)[:2]:
+    if shipped is not None and not replace and eval_key(shipped)[:2] >= eval_key(ev)[:2]:
         return {"scenario": scenario, "algo": algo, "cell": cell_id, "kept": True, "agent": str(out_dir),
                 "success_rate": shipped.get("success_rate"), "completion_rate": shipped.get("completion_rate"),
                 "env_steps": shipped.get("env_steps"),

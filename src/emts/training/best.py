@@ -32,21 +32,12 @@ def best_eval_of(run_dir: Path) -> dict | None:
         return None
 
 
-def update_best(run_dir: Path, ckpt: Path | None = None) -> dict | None:
-    """Copy checkpoint ``ckpt`` (default: the latest) to RUN/best/ if it was taken right after an
-    evaluation that beats RUN/best/'s; returns the best evaluation so far."""
-    run_dir = Path(run_dir)
+def update_best(run_dir: Path, ckpt: Path) -> dict | None:
+    """Copy checkpoint ``ckpt`` to RUN/best/ if it was taken right after an evaluation that beats
+    RUN/best/'s; returns the best evaluation so far."""
+    run_dir, ckpt = Path(run_dir), Path(ckpt)
     best = best_eval_of(run_dir)
-    if ckpt is None:
-        try:
-            name = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["name"]
-        except (OSError, ValueError, KeyError):
-            return best
-        ckpt = run_dir / "checkpoints" / name
-    try:
-        st = json.loads((ckpt / "state.json").read_text())
-    except (OSError, ValueError):
-        return best
+    st = json.loads((ckpt / "state.json").read_text())
     if not st.get("evals"):
         return best
     last = st["evals"][-1]
@@ -55,14 +46,10 @@ def update_best(run_dir: Path, ckpt: Path | None = None) -> dict | None:
     tmp = run_dir / f".{BEST_DIR}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    try:
-        shutil.copy2(ckpt / "model.safetensors", tmp / "model.safetensors")
-    except OSError:  # pruned meanwhile (a reader outside the trainer); the trainer's own call never races
-        shutil.rmtree(tmp, ignore_errors=True)
-        return best
+    shutil.copy2(ckpt / "model.safetensors", tmp / "model.safetensors")
     atomic_write_json(tmp / "state.json", {"config": st["config"], "counters": st["counters"], "evals": [last],
                                            "checkpoint": ckpt.name})
-    old = run_dir / f".{BEST_DIR}.old"
+    old = run_dir / f".{BEST_DIR}.old"  # swap in: RUN/best/ is always whole, old or new
     shutil.rmtree(old, ignore_errors=True)
     best_dir = run_dir / BEST_DIR
     if best_dir.exists():
