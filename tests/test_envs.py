@@ -125,3 +125,24 @@ def test_3d_rendering_without_assets_is_a_clear_error():
         pytest.skip("the full MetaDrive asset pack is installed here")
     with pytest.raises(SimulatorError, match="asset pack"):
         prepare_metadrive(render_3d=True)
+
+
+def test_an_env_starts_no_sound_thread_and_the_mixer_stays_available():
+    """MetaDrive's view calls pygame.init(); in an emts env that must not open an audio device
+    (SDL's audio thread), while a user's own pygame.mixer.init() still works. In a fresh
+    interpreter, since this one may have pygame initialised already."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, gymnasium as gym, emts, pygame\n"
+        "env = gym.make('emts/highway-v0', time_limit=10); env.reset(seed=100000); env.step([0.2, 0.0])\n"
+        "names = lambda: sorted(open(f'/proc/self/task/{t}/comm').read().strip() for t in os.listdir('/proc/self/task'))\n"
+        "print(pygame.get_init(), pygame.mixer.get_init(), [n for n in names() if n.startswith('SDLAudio')])\n"
+        "pygame.mixer.init(); print(pygame.mixer.get_init() is not None); env.close()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    first, second = r.stdout.strip().splitlines()[-2:]
+    assert first == "True None []"
+    assert second == "True"

@@ -19,10 +19,25 @@ _PATCHED = False
 
 
 def quiet_media_drivers() -> None:
-    """pygame renders the bird's-eye view offscreen; no display and no sound card needed."""
+    """pygame renders the bird's-eye view offscreen; no display and no sound card needed.
+
+    MetaDrive's view calls ``pygame.init()``, which also opens an audio device: SDL then runs a
+    real-time audio thread for the life of the process, even with the dummy driver. Nothing here
+    plays sound, and a native thread started at that moment is the likeliest source of the rare
+    segmentation faults seen while a view was being created, so ``pygame.init()`` leaves the mixer
+    alone (an explicit ``pygame.mixer.init()`` still works).
+    """
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame.mixer
+
+    # pygame.init() calls each module's _internal_mod_init (pygame's base.c, pg_mod_autoinit)
+    pygame.mixer._internal_mod_init = _leave_the_mixer_alone
+
+
+def _leave_the_mixer_alone() -> None:
+    return None
 
 
 def metadrive_assets_dir() -> Path:
