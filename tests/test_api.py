@@ -47,10 +47,11 @@ def untrained_highway_checkpoint(path: Path, simulations: int = 4, algo: str = "
 
 
 def run_example(code: str) -> list[str]:
-    """Run the example in a fresh interpreter. It died once in CI from SIGSEGV (-11) with nothing
-    printed and has not been reproduced in 30 fresh runs, so one death by a signal is retried;
-    faulthandler and unbuffered output (-X faulthandler -u) show where it died if it happens
-    again, and an ordinary error or a second signal still fails."""
+    """Run the example in a fresh interpreter. MetaDrive's view died rarely from SIGSEGV (-11)
+    in CI, never reproduced here; its likeliest cause is gone (docs/journal/
+    2026-12-23-segfault-in-the-view.md), and one death by a signal is still retried, with
+    faulthandler and unbuffered output (-X faulthandler -u) showing where it died. An ordinary
+    error or a second signal fails."""
     command = [sys.executable, "-X", "faulthandler", "-u", "-c", code]
     r = subprocess.run(command, capture_output=True, text=True, timeout=300)
     if r.returncode < 0:
