@@ -114,19 +114,29 @@ def test_baselines_train_on_the_toy_task(tmp_path, algo):
     assert r.decisions == r.steps  # per-step actions
 
 
-def test_the_trainer_keeps_the_network_of_its_best_evaluation(tmp_path):
+def test_the_trainer_keeps_the_network_of_its_best_evaluation(tmp_path, monkeypatch):
     """RUN/best/ holds the checkpoint taken right after the best evaluation (success, then
     completion, then the later one), whatever came after it: the trainer writes it itself, so no
-    evaluation is missed between two looks of a watcher (a 1-s poll once missed a toy cell's best)."""
+    evaluation is missed between two looks of a watcher (a 1-s poll once missed a toy cell's best).
+    The evaluations are real, their success rates scripted, so that the run goes on past its best
+    whatever the toy agent learns (a real curve peaked at the last evaluation in one CI run)."""
+    import emts.training.trainer as trainer_module
     from emts.networks.muzero import MuZeroNet
     from emts.training.best import BEST_DIR, eval_key
     from emts.training.trainer import train
 
+    scripted = iter([0.0, 0.5, 0.75, 0.25, 0.5, 0.25, 0.0, 0.25, 0.5, 0.25])
+    real_evaluate = trainer_module.evaluate_greedy
+
+    def evaluate_with_scripted_success(*args, **kwargs):
+        return {**real_evaluate(*args, **kwargs), "success_rate": next(scripted)}
+
+    monkeypatch.setattr(trainer_module, "evaluate_greedy", evaluate_with_scripted_success)
     res = train(toy_config(env_steps=2400, eval={"episodes": 4, "every_env_steps": 400},
                            checkpoint={"every_env_steps": 100, "keep": 100}, backend="serial"), tmp_path / "run")
-    assert len(res.evals) >= 6
+    assert 6 <= len(res.evals) <= 10
     best = max(res.evals, key=eval_key)
-    assert best is not res.evals[-1], "the run should go on past its best evaluation (else the test shows nothing)"
+    assert best is res.evals[2] and best["success_rate"] == 0.75
     kept = json.loads((tmp_path / "run" / BEST_DIR / "state.json").read_text())
     assert kept["evals"] == [json.loads(json.dumps(best))] and kept["counters"]["env_steps"] == best["env_steps"]
     source = tmp_path / "run" / "checkpoints" / kept["checkpoint"]
