@@ -335,6 +335,56 @@ def test_mixed_control_alternates_expert_segments_and_learner_skills(share, take
         assert abs(decisions_expert / (decisions_expert + learner.calls) - share) < 0.12
 
 
+class _BrakesEvery:
+    """An expert that brakes (throttle -0.8) at steps 40, 140, 240, ... and drives on otherwise."""
+
+    name = "expert-x"
+
+    def reset(self, env, seed):
+        self.t = -1
+
+    def act(self, obs, env):
+        self.t += 1
+        return np.array([-0.8 if self.t % 100 == 40 else 0.6, 0.0])
+
+
+@pytest.mark.parametrize("learner_throttle,expect_interventions", [(0.4, True), (-0.5, False)])
+def test_mixed_control_expert_intervenes_where_it_brakes_and_the_learner_does_not(learner_throttle,
+                                                                                  expect_interventions):
+    from emts.experts.dataset import MixedControlDriver
+
+    learner = _Const("enc", [learner_throttle, 0.1], T=10)
+    d = MixedControlDriver(_BrakesEvery(), learner, 0.0, 7, intervene_below=-0.3)  # share 0: the learner drives
+    d.reset(None, 3)
+    flags, acts = [], []
+    for _ in range(1000):
+        acts.append(d.act(None, None))
+        flags.append(d.expert_in_control)
+    flags, acts = np.array(flags), np.array(acts)
+    if expect_interventions:  # from each braking step on, mid-skill, the expert drives 7 steps
+        want = np.zeros(1000, bool)
+        for b in range(40, 1000, 100):
+            want[b:b + 7] = True
+        np.testing.assert_array_equal(flags, want)
+        assert d.interventions == 10
+        np.testing.assert_array_equal(acts[40], [-0.8, 0.0])
+        np.testing.assert_array_equal(acts[41:47], np.tile([0.6, 0.0], (6, 1)))
+        np.testing.assert_array_equal(acts[47], [learner_throttle, 0.1])  # a fresh skill after the takeover
+    else:  # the learner brakes too: no reason to intervene
+        assert not flags.any() and d.interventions == 0
+
+
+def test_intervene_below_needs_a_learner(tmp_path):
+    from emts.envs.config import EnvConfig
+    from emts.errors import UserError
+    from emts.experts.dataset import CollectRequest, collect
+
+    with pytest.raises(UserError, match="needs --learner"):
+        collect(CollectRequest("expert-cruise", EnvConfig(scenario="highway"), 1, tmp_path / "d", intervene_below=-0.3),
+                progress=False)
+    assert not (tmp_path / "d").exists()
+
+
 def test_mixed_control_windows_are_the_experts_only():
     from emts.experts.train import episode_windows
 

@@ -30,8 +30,9 @@ def cmd_collect(args) -> int:
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
     req = CollectRequest(args.expert, _env_config(args), args.episodes, Path(args.out), args.seed, args.workers,
-                         args.learner, args.expert_share, args.takeover_steps, _noise_std(args.action_noise),
-                         args.noise_corr)
+                         learner=args.learner, expert_share=args.expert_share, takeover_steps=args.takeover_steps,
+                         intervene_below=args.intervene_below, action_noise=_noise_std(args.action_noise),
+                         noise_corr=args.noise_corr)
     manifest = collect(req)
     s = manifest["summary"]
     print(f"{manifest['expert']} on {manifest['scenario']}: {s['episodes']}/{args.episodes} episodes, {s['steps']} steps, "
@@ -165,6 +166,9 @@ def register(sub) -> None:
     c.add_argument("--expert-share", type=float, default=0.5,
                    help="mixed control: chance that the expert takes over at each learner decision")
     c.add_argument("--takeover-steps", type=int, default=20, help="mixed control: steps the expert drives once it takes over")
+    c.add_argument("--intervene-below", type=float, default=None, metavar="THROTTLE",
+                   help="mixed control: the expert also takes over at once whenever its throttle is below THROTTLE "
+                        "(it brakes) and the learner's next action's is not (HG-DAgger-style intervention)")
     c.add_argument("--action-noise", default=None, metavar="THROTTLE,STEER",
                    help="noise injection (DART): the expert drives with AR(1) Gaussian noise of these standard "
                         "deviations on its executed actions; its own actions are the labels")

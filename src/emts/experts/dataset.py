@@ -36,7 +36,11 @@ collection resumes without losing or duplicating episodes.
 **Mixed control (DAgger).** With a ``learner`` (an intention encoder, ``--learner``), the learner
 and the expert take turns: at each decision the learner is due, the expert takes over for
 ``takeover_steps`` steps with probability ``expert_share``, otherwise the learner executes one
-skill (T steps, open loop, as EMTS acts). ``expert_control`` marks the expert's steps; only
+skill (T steps, open loop, as EMTS acts). With ``intervene_below`` (``--intervene-below
+THROTTLE``) the expert also takes over at once, mid-skill, whenever its own throttle falls below
+that value while the learner's next action does not (the expert brakes where the learner would
+drive on: HG-DAgger's gated intervention, Kelly et al. 2019), so that the data hold the states
+where braking is due, which learner and expert rarely reach otherwise. ``expert_control`` marks the expert's steps; only
 windows driven by the expert throughout are training windows (:mod:`emts.experts.train`), so an
 encoder learns what its expert does *from the states the encoder itself reaches*. The expert
 policy sees every step (its lane and timers stay in sync while the learner drives).
@@ -103,10 +107,12 @@ class MixedControlDriver:
     ``expert_in_control`` says who produced the last action of :meth:`act`.
     """
 
-    def __init__(self, expert, learner, expert_share: float, takeover_steps: int):
+    def __init__(self, expert, learner, expert_share: float, takeover_steps: int, intervene_below: float | None = None):
         self.expert, self.learner = expert, learner
         self.name = expert.name
         self.expert_share, self.takeover_steps = float(expert_share), int(takeover_steps)
+        self.intervene_below = None if intervene_below is None else float(intervene_below)
+        self.interventions = 0  # this episode's
         self.rng = np.random.default_rng(0)
         self.queue: list[np.ndarray] = []
         self.expert_left = 0
@@ -116,7 +122,7 @@ class MixedControlDriver:
         self.expert.reset(env, seed)
         self.learner.reset(env, seed)
         self.rng = np.random.default_rng([int(seed), 7])
-        self.queue, self.expert_left = [], 0
+        self.queue, self.expert_left, self.interventions = [], 0, 0
 
     def act(self, obs, env) -> np.ndarray:
         a_expert = np.asarray(self.expert.act(obs, env), dtype=np.float64).reshape(2)  # every step: keeps its state
@@ -126,6 +132,9 @@ class MixedControlDriver:
             else:
                 skill = np.asarray(self.learner.act(obs, env), dtype=np.float64)
                 self.queue = list(skill.reshape(-1, 2))
+        if self.queue and self.intervene_below is not None and a_expert[0] < self.intervene_below <= self.queue[0][0]:
+            self.queue, self.expert_left = [], self.takeover_steps
+            self.interventions += 1
         if self.expert_left > 0:
             self.expert_left -= 1
             self.expert_in_control = True
@@ -367,6 +376,7 @@ class CollectRequest:
     learner: str | None = None  # mixed control: an encoder checkpoint or shipped expert name
     expert_share: float = 0.5  # mixed control: chance that the expert takes over at a learner decision
     takeover_steps: int = 20  # mixed control: steps the expert drives once it takes over
+    intervene_below: float | None = None  # mixed control: the expert takes over when its throttle is below this
     action_noise: tuple[float, float] | None = None  # noise injection: std of [throttle, steer] noise
     noise_corr: float = 0.9  # noise injection: AR(1) correlation per 0.1 s step
 
@@ -374,7 +384,10 @@ class CollectRequest:
     def mixed(self) -> dict[str, Any] | None:
         if self.learner is None:
             return None
-        return {"learner": self.learner, "expert_share": self.expert_share, "takeover_steps": self.takeover_steps}
+        mixed = {"learner": self.learner, "expert_share": self.expert_share, "takeover_steps": self.takeover_steps}
+        if self.intervene_below is not None:  # absent otherwise: earlier datasets' manifests stay equal
+            mixed["intervene_below"] = float(self.intervene_below)
+        return mixed
 
     @property
     def noise(self) -> dict[str, Any] | None:
@@ -395,7 +408,7 @@ def make_collect_driver(expert: str, mixed: dict[str, Any] | None, noise: dict[s
 
     spec = mixed["learner"]
     learner = EncoderAgent.load(spec.split(":", 1)[1] if spec.startswith("encoder:") else spec)
-    return MixedControlDriver(driver, learner, mixed["expert_share"], mixed["takeover_steps"])
+    return MixedControlDriver(driver, learner, mixed["expert_share"], mixed["takeover_steps"], mixed.get("intervene_below"))
 
 
 def dataset_seeds(req: CollectRequest) -> list[int]:
@@ -470,7 +483,11 @@ def collect(req: CollectRequest, progress: bool = True) -> dict[str, Any]:
             raise UserError(f"--expert-share must lie in (0, 1], got {req.expert_share}")
         if req.takeover_steps < 1:
             raise UserError(f"--takeover-steps must be at least 1, got {req.takeover_steps}")
+        if req.intervene_below is not None and not -1.0 < req.intervene_below <= 1.0:
+            raise UserError(f"--intervene-below takes a throttle in (-1, 1], got {req.intervene_below}")
         make_collect_driver(req.expert, req.mixed)  # fail fast on a missing or unreadable learner
+    if req.intervene_below is not None and req.learner is None:
+        raise UserError("--intervene-below is a mixed-control setting: it needs --learner")
     if req.action_noise is not None:
         if req.learner is not None:
             raise UserError("--action-noise and --learner are two ways of leaving the expert's states; use one")
