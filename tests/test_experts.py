@@ -365,13 +365,12 @@ def test_mixed_control_expert_intervenes_where_it_brakes_and_the_learner_does_no
         want = np.zeros(1000, bool)
         for b in range(40, 1000, 100):
             want[b:b + 7] = True
-        np.testing.assert_array_equal(flags, want)
-        assert d.interventions == 10
+        np.testing.assert_array_equal(flags, want)  # ten takeovers, each at a braking step
         np.testing.assert_array_equal(acts[40], [-0.8, 0.0])
         np.testing.assert_array_equal(acts[41:47], np.tile([0.6, 0.0], (6, 1)))
         np.testing.assert_array_equal(acts[47], [learner_throttle, 0.1])  # a fresh skill after the takeover
     else:  # the learner brakes too: no reason to intervene
-        assert not flags.any() and d.interventions == 0
+        assert not flags.any()
 
 
 def test_intervene_below_needs_a_learner(tmp_path):

@@ -40,10 +40,11 @@ skill (T steps, open loop, as EMTS acts). With ``intervene_below`` (``--interven
 THROTTLE``) the expert also takes over at once, mid-skill, whenever its own throttle falls below
 that value while the learner's next action does not (the expert brakes where the learner would
 drive on: HG-DAgger's gated intervention, Kelly et al. 2019), so that the data hold the states
-where braking is due, which learner and expert rarely reach otherwise. ``expert_control`` marks the expert's steps; only
-windows driven by the expert throughout are training windows (:mod:`emts.experts.train`), so an
-encoder learns what its expert does *from the states the encoder itself reaches*. The expert
-policy sees every step (its lane and timers stay in sync while the learner drives).
+where braking is due, which learner and expert rarely reach otherwise. ``expert_control`` marks
+the expert's steps; only windows driven by the expert throughout are training windows
+(:mod:`emts.experts.train`), so an encoder learns what its expert does *from the states the
+encoder itself reaches*. The expert policy sees every step (its lane and timers stay in sync
+while the learner drives).
 
 **Noise injection (DART, Laskey et al. 2017).** With ``action_noise`` (``--action-noise
 THROTTLE,STEER``) the expert drives every step, but each executed action carries Gaussian noise,
@@ -112,7 +113,6 @@ class MixedControlDriver:
         self.name = expert.name
         self.expert_share, self.takeover_steps = float(expert_share), int(takeover_steps)
         self.intervene_below = None if intervene_below is None else float(intervene_below)
-        self.interventions = 0  # this episode's
         self.rng = np.random.default_rng(0)
         self.queue: list[np.ndarray] = []
         self.expert_left = 0
@@ -122,7 +122,7 @@ class MixedControlDriver:
         self.expert.reset(env, seed)
         self.learner.reset(env, seed)
         self.rng = np.random.default_rng([int(seed), 7])
-        self.queue, self.expert_left, self.interventions = [], 0, 0
+        self.queue, self.expert_left = [], 0
 
     def act(self, obs, env) -> np.ndarray:
         a_expert = np.asarray(self.expert.act(obs, env), dtype=np.float64).reshape(2)  # every step: keeps its state
@@ -134,7 +134,6 @@ class MixedControlDriver:
                 self.queue = list(skill.reshape(-1, 2))
         if self.queue and self.intervene_below is not None and a_expert[0] < self.intervene_below <= self.queue[0][0]:
             self.queue, self.expert_left = [], self.takeover_steps
-            self.interventions += 1
         if self.expert_left > 0:
             self.expert_left -= 1
             self.expert_in_control = True
