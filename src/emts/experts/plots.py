@@ -210,7 +210,7 @@ def make_plots(out: str | Path, dirs: Sequence[str], encoders: Sequence[str] | N
     pick = rng.choice(moving if len(moving) >= n_bev else np.arange(M), size=min(n_bev, M), replace=False)
     cols = min(3, len(pick))
     rows = -(-len(pick) // cols)
-    fig, axs = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.8 * rows), squeeze=False)
+    fig, axs = plt.subplots(rows, cols, figsize=(3.6 * cols, 4.3 * rows), squeeze=False)
     with torch.no_grad():
         for ax, i in zip(axs.flat, pick):
             ax.imshow(bev_rgb(obs[i]), interpolation="nearest")
