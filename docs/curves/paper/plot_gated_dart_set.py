@@ -22,6 +22,6 @@ for label, path, col in runs:
         ax.plot(x, [float(r[m]) for r in rows], "-o", ms=3, color=col, label=label)
 for ax, t in zip(axs, ("success rate", "route completion")):
     ax.set_xlabel("env steps (k)"); ax.set_title(t + " (24 curve seeds, paper highway)", fontsize=9); ax.set_ylim(0, 1.02); ax.grid(alpha=0.3)
-    ax.set_xlim(-2, 104)
+    ax.set_xlim(-2, 124)
 axs[0].legend(fontsize=7)
 fig.tight_layout(); fig.savefig(sys.argv[1], dpi=110)
