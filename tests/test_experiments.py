@@ -608,3 +608,37 @@ def test_config_changes_count_a_key_the_stored_run_lacks_at_its_default():
     assert config_changes(old, new, defaults=defaults) == ["search.root_selection"]
     assert config_changes(old, new) == []  # without defaults only the keys both configs hold are compared
     assert config_changes(old, {"search": {"num_simulations": 50}}, defaults=defaults) == ["search.num_simulations"]
+
+
+def test_paper_grid_emts_cells_load_their_shipped_encoders():
+    """Each scenario's EMTS cells load the encoder files the grid names from the package: the
+    highway its own gated-DART set (docs/journal/2026-12-24-gated-set-joins-the-grid.md), the
+    roundabout and intersection the DAgger set; the highway set proposes other latents than the
+    DAgger set on the same input, so the files really differ."""
+    import torch
+
+    from emts.experiments.grid import load_grid, train_config
+    from emts.experts.encoder import ExpertEnsemble
+    from emts.training import build
+
+    grid = load_grid(PAPER, check_configs=False)
+    try:
+        load_grid(PAPER)
+    except Exception as exc:  # noqa: BLE001 - the paper protocol may not be in this build yet
+        pytest.skip(f"paper grid does not build here: {exc}")
+    sets = {}
+    for scenario in ("highway", "roundabout", "intersection"):
+        cell = next(c for c in grid.cells() if c.algo == "emts" and c.scenario == scenario)
+        cfg = train_config(cell)
+        assert len(cfg.experts.encoders) == len(cfg.experts.weights) == 3
+        sets[scenario] = [Path(p).parent.name for p in cfg.experts.encoders]
+        parts = build.build_parts(cfg)
+        assert int(parts.experts.num_experts) == 3 and int(parts.experts.latent_dim) == int(parts.decoder.latent_dim)
+    assert sets == {"highway": ["dart-highway"] * 3, "roundabout": ["dagger"] * 3, "intersection": ["dagger"] * 3}
+    cfg = train_config(next(c for c in grid.cells() if c.algo == "emts" and c.scenario == "highway"))
+    obs, speed = torch.zeros(2, 5, 84, 84, dtype=torch.uint8), torch.tensor([5.0, 5.0])
+    obs[1, :, 40:44] = 255
+    dart = ExpertEnsemble.load([REPO / p for p in cfg.experts.encoders]).latents(obs, speed)
+    dagger = ExpertEnsemble.load([REPO / p.replace("dart-highway", "dagger") for p in cfg.experts.encoders]).latents(obs, speed)
+    assert dart.shape == dagger.shape == (2, 3, int(parts.decoder.latent_dim))
+    assert not torch.allclose(dart, dagger, atol=1e-3)

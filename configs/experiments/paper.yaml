@@ -83,7 +83,15 @@ algorithms:
         value_scale_start: 0.01
         value_scale_ramp_steps: 150000
     scenario_settings:           # experts.weights: each encoder's completion driving alone there
-      highway: {experts: {weights: [0.78, 0.16, 0.35]}}          # normal, aggressive, cruise
+      # the highway's own encoders, from noise-injected demonstrations and a gated expert round:
+      # three seeds at 0.58-0.64 mean success over 60-120 k against 0.21-0.38 with the DAgger set
+      # (docs/journal/2026-12-24-gated-set-joins-the-grid.md)
+      highway:
+        experts:
+          encoders: [src/emts/assets/experts/dart-highway/expert-normal.safetensors,
+                     src/emts/assets/experts/dart-highway/expert-aggressive.safetensors,
+                     src/emts/assets/experts/dart-highway/expert-cruise.safetensors]
+          weights: [0.57, 0.03, 0.41]                            # normal, aggressive, cruise
       roundabout: {experts: {weights: [0.17, 0.28, 0.18]}}
       intersection: {experts: {weights: [0.41, 0.22, 0.24]}}
   muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
