@@ -626,19 +626,18 @@ def test_paper_grid_emts_cells_load_their_shipped_encoders():
         load_grid(PAPER)
     except Exception as exc:  # noqa: BLE001 - the paper protocol may not be in this build yet
         pytest.skip(f"paper grid does not build here: {exc}")
-    sets = {}
-    for scenario in ("highway", "roundabout", "intersection"):
-        cell = next(c for c in grid.cells() if c.algo == "emts" and c.scenario == scenario)
-        cfg = train_config(cell)
+    configs = {s: train_config(next(c for c in grid.cells() if c.algo == "emts" and c.scenario == s))
+               for s in ("highway", "roundabout", "intersection")}
+    for cfg in configs.values():
         assert len(cfg.experts.encoders) == len(cfg.experts.weights) == 3
-        sets[scenario] = [Path(p).parent.name for p in cfg.experts.encoders]
         parts = build.build_parts(cfg)
         assert int(parts.experts.num_experts) == 3 and int(parts.experts.latent_dim) == int(parts.decoder.latent_dim)
+    sets = {s: [Path(p).parent.name for p in cfg.experts.encoders] for s, cfg in configs.items()}
     assert sets == {"highway": ["dart-highway"] * 3, "roundabout": ["dagger"] * 3, "intersection": ["dagger"] * 3}
-    cfg = train_config(next(c for c in grid.cells() if c.algo == "emts" and c.scenario == "highway"))
+    highway = configs["highway"].experts.encoders
     obs, speed = torch.zeros(2, 5, 84, 84, dtype=torch.uint8), torch.tensor([5.0, 5.0])
     obs[1, :, 40:44] = 255
-    dart = ExpertEnsemble.load([REPO / p for p in cfg.experts.encoders]).latents(obs, speed)
-    dagger = ExpertEnsemble.load([REPO / p.replace("dart-highway", "dagger") for p in cfg.experts.encoders]).latents(obs, speed)
+    dart = ExpertEnsemble.load([REPO / p for p in highway]).latents(obs, speed)
+    dagger = ExpertEnsemble.load([REPO / p.replace("dart-highway", "dagger") for p in highway]).latents(obs, speed)
     assert dart.shape == dagger.shape == (2, 3, int(parts.decoder.latent_dim))
     assert not torch.allclose(dart, dagger, atol=1e-3)
