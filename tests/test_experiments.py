@@ -613,8 +613,9 @@ def test_config_changes_count_a_key_the_stored_run_lacks_at_its_default():
 def test_paper_grid_emts_cells_load_their_shipped_encoders():
     """Each scenario's EMTS cells load the encoder files the grid names from the package: the
     highway its own gated-DART set (docs/journal/2026-12-24-gated-set-joins-the-grid.md), the
-    roundabout and intersection the DAgger set; the highway set proposes other latents than the
-    DAgger set on the same input, so the files really differ."""
+    roundabout gated-DART aggressive and cruise encoders beside the DAgger normal one, the
+    intersection the DAgger set; each gated-DART encoder proposes other latents than the DAgger
+    encoder of the same expert on the same input, so the files really differ."""
     import torch
 
     from emts.experiments.grid import load_grid, train_config
@@ -633,7 +634,8 @@ def test_paper_grid_emts_cells_load_their_shipped_encoders():
         parts = build.build_parts(cfg)
         assert int(parts.experts.num_experts) == 3 and int(parts.experts.latent_dim) == int(parts.decoder.latent_dim)
     sets = {s: [Path(p).parent.name for p in cfg.experts.encoders] for s, cfg in configs.items()}
-    assert sets == {"highway": ["dart-highway"] * 3, "roundabout": ["dagger"] * 3, "intersection": ["dagger"] * 3}
+    assert sets == {"highway": ["dart-highway"] * 3, "roundabout": ["dagger", "dart-roundabout", "dart-roundabout"],
+                    "intersection": ["dagger"] * 3}
     highway = configs["highway"].experts.encoders
     obs, speed = torch.zeros(2, 5, 84, 84, dtype=torch.uint8), torch.tensor([5.0, 5.0])
     obs[1, :, 40:44] = 255
@@ -641,3 +643,8 @@ def test_paper_grid_emts_cells_load_their_shipped_encoders():
     dagger = ExpertEnsemble.load([REPO / p.replace("dart-highway", "dagger") for p in highway]).latents(obs, speed)
     assert dart.shape == dagger.shape == (2, 3, int(parts.decoder.latent_dim))
     assert not torch.allclose(dart, dagger, atol=1e-3)
+    roundabout = configs["roundabout"].experts.encoders
+    dart_rb = ExpertEnsemble.load([REPO / p for p in roundabout]).latents(obs, speed)
+    dagger_rb = ExpertEnsemble.load([REPO / p.replace("dart-roundabout", "dagger") for p in roundabout]).latents(obs, speed)
+    assert torch.equal(dart_rb[:, 0], dagger_rb[:, 0])  # the normal encoder is the DAgger one
+    assert not torch.allclose(dart_rb[:, 1:], dagger_rb[:, 1:], atol=1e-3)

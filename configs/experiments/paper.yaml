@@ -92,7 +92,14 @@ algorithms:
                      src/emts/assets/experts/dart-highway/expert-aggressive.safetensors,
                      src/emts/assets/experts/dart-highway/expert-cruise.safetensors]
           weights: [0.57, 0.03, 0.41]                            # normal, aggressive, cruise
-      roundabout: {experts: {weights: [0.17, 0.28, 0.18]}}
+      # the roundabout's aggressive and cruise encoders from the same recipe, beside the DAgger normal one
+      # (docs/journal/2026-12-24-gated-set-on-the-roundabout.md)
+      roundabout:
+        experts:
+          encoders: [src/emts/assets/experts/dagger/expert-normal.safetensors,
+                     src/emts/assets/experts/dart-roundabout/expert-aggressive.safetensors,
+                     src/emts/assets/experts/dart-roundabout/expert-cruise.safetensors]
+          weights: [0.17, 0.28, 0.35]                            # normal, aggressive, cruise
       intersection: {experts: {weights: [0.41, 0.22, 0.24]}}
   muzero: {hours_per_cell: 4.5}              # 49 discrete actions, full expansion
   smz-discrete: {hours_per_cell: 5.0}        # K of the 49 actions sampled
