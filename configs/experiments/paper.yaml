@@ -83,8 +83,7 @@ algorithms:
         value_scale_start: 0.01
         value_scale_ramp_steps: 150000
     scenario_settings:           # experts.weights: each encoder's completion driving alone there
-      # the highway's own encoders, from noise-injected demonstrations and a gated expert round:
-      # three seeds at 0.62-0.72 mean success over 60-150 k against 0.35 for the DAgger-set cell
+      # the highway's own encoders, from noise-injected demonstrations and a gated expert round
       # (docs/journal/2026-12-24-gated-set-joins-the-grid.md)
       highway:
         experts:
