@@ -119,6 +119,29 @@ def test_trace_command_real_episode(tmp_path):
     assert all(d["throttle"] == pytest.approx(0.5) for d in ep["decisions"])
 
 
+def test_trace_summary_counts_what_limits_an_experts_speed():
+    """Hand-built decisions: limited_by shares and standing-by-limit shares over the 4 labelled ones."""
+    from emts.evaluation.trace import Decision, summarize_traces
+
+    ds = [Decision(0.0, 5.0, 0.0, 0.0, 0.0, None, "front"), Decision(0.5, None, None, 0.0, 0.0, None, "conflict"),
+          Decision(20.0, None, None, 0.5, 0.0, None, "free"), Decision(10.0, 8.0, 9.0, 0.1, 0.0, None, "front"),
+          Decision(0.0, None, None, 0.0, 0.0)]  # unlabelled (not a styled expert): not counted
+    s = summarize_traces([{"end": "timeout", "decisions": [d._asdict() for d in ds]}])
+    assert s["limited_by_share"] == {"conflict": 0.25, "free": 0.25, "front": 0.5}
+    assert s["standing_by_share"] == {"conflict": 0.25, "free": 0.0, "front": 0.25}
+    assert "limited_by_share" not in summarize_traces([{"end": "timeout", "decisions": [ds[-1]._asdict()]}])
+
+
+def test_trace_of_a_styled_expert_names_its_speed_limit(tmp_path):
+    r = run("trace", "--scenario", "highway", "--policy", "expert-normal", "--episodes", "1", "--env.time_limit", "30",
+            "--json", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    (ep,) = json.loads((tmp_path / "trace.json").read_text())["episodes"]
+    assert all(d["limited_by"].split("+")[0] in {"free", "front", "cut-in", "conflict"} for d in ep["decisions"])
+    assert sum(summary["limited_by_share"].values()) == pytest.approx(1.0)
+
+
 def test_source_names_label_every_child():
     import numpy as np
 

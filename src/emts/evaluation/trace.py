@@ -3,7 +3,9 @@
 For each decision: the ego speed, the nearest car ahead in the ego's lane (gap and speed,
 from MetaDrive's traffic manager: privileged, for diagnosis only) and the mean throttle and
 steer of the executed actions, and for EMTS where the executed child came from (a draw from the
-network's f, an expert's proposal, or a primitive). A decision *stalls* when the car stands
+network's f, an expert's proposal, or a primitive), and for the styled experts what limits the
+speed (``limited_by``: free road, the car in front, a cut-in, a predicted conflict; ``+curve`` when a
+curve caps the target speed too). A decision *stalls* when the car stands
 (< ``STOPPED_KMH``) with no car within ``FREE_ROAD_M`` ahead in its lane. A crash lists the cars within 8 m
 (longitudinal and lateral offset in the ego frame, speed).
 """
@@ -26,6 +28,7 @@ class Decision(NamedTuple):
     throttle: float  # mean over the executed steps
     steer: float
     source: Optional[str] = None  # EMTS: where the executed child came from (network, an expert's name, primitive)
+    limited_by: Optional[str] = None  # styled experts: free, front, cut-in or conflict (+curve)
 
 
 def front_car(env) -> tuple[Optional[float], Optional[float]]:
@@ -68,8 +71,9 @@ def trace_episode(env, agent, seed: int) -> dict[str, Any]:
         a = np.asarray(action).reshape(-1, 2)
         gap, front_kmh = front_car(env)
         source = agent.chosen_source() if hasattr(agent, "chosen_source") else None
+        limited_by = getattr(getattr(agent, "policy", None), "limit", None)
         decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()),
-                                  float(a[:, 1].mean()), source))
+                                  float(a[:, 1].mean()), source, limited_by))
 
     r = run_episode(env, agent, seed, on_decision=record)
     end = "success" if r.success else "crash" if r.crash else "out_of_road" if r.out_of_road else "timeout"
@@ -84,7 +88,14 @@ def summarize_traces(episodes: list[dict]) -> dict[str, Any]:
     stalls = sum(is_stall(Decision(**d)) for e in episodes for d in e["decisions"])
     ends = [e["end"] for e in episodes]
     sources = [d.get("source") for e in episodes for d in e["decisions"] if d.get("source") is not None]
-    return {"episodes": len(episodes), "decisions": n, "stall_share": stalls / max(n, 1),
+    limits = [(d["limited_by"], d["speed_kmh"] < STOPPED_KMH) for e in episodes for d in e["decisions"]
+              if d.get("limited_by") is not None]
+    out = {"episodes": len(episodes), "decisions": n, "stall_share": stalls / max(n, 1),
             "chosen_source_share": {s: sources.count(s) / len(sources) for s in sorted(set(sources))},
             "mean_speed_kmh": float(np.mean([d["speed_kmh"] for e in episodes for d in e["decisions"]])) if n else 0.0,
             "ends": {k: ends.count(k) for k in ("success", "crash", "out_of_road", "timeout")}}
+    if limits:  # share of decisions by what limits the speed, and standing still by the same
+        kinds = sorted({k for k, _ in limits})
+        out["limited_by_share"] = {k: sum(1 for x, _ in limits if x == k) / len(limits) for k in kinds}
+        out["standing_by_share"] = {k: sum(1 for x, st in limits if x == k and st) / len(limits) for k in kinds}
+    return out
