@@ -71,7 +71,7 @@ def trace_episode(env, agent, seed: int) -> dict[str, Any]:
         a = np.asarray(action).reshape(-1, 2)
         gap, front_kmh = front_car(env)
         source = agent.chosen_source() if hasattr(agent, "chosen_source") else None
-        limited_by = getattr(getattr(agent, "policy", None), "limit", None)
+        limited_by = agent.speed_limited_by() if hasattr(agent, "speed_limited_by") else None
         decisions.append(Decision(float(env.vehicle.speed_km_h), gap, front_kmh, float(a[:, 0].mean()),
                                   float(a[:, 1].mean()), source, limited_by))
 

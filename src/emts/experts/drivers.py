@@ -77,6 +77,11 @@ class MetaDrivePolicyDriver:
     def act(self, obs, env) -> np.ndarray:
         return from_metadrive_action(self.policy.act())
 
+    def speed_limited_by(self) -> str | None:
+        """What limited the speed at the last action (styled experts: free, front, cut-in or
+        conflict, +curve; None for policies that do not say)."""
+        return getattr(self.policy, "limit", None)
+
 
 #: The N=3 demonstrators of EMTS (docs/experts.md): class-attribute overrides of
 #: :class:`emts.experts.policies.StyledIDMPolicy` (IDM in SI units, cut-in and conflict aware).
