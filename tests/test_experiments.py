@@ -648,3 +648,92 @@ def test_paper_grid_emts_cells_load_their_shipped_encoders():
     dagger_rb = ExpertEnsemble.load([REPO / p.replace("dart-roundabout", "dagger") for p in roundabout]).latents(obs, speed)
     assert torch.equal(dart_rb[:, 0], dagger_rb[:, 0])  # the normal encoder is the DAgger one
     assert not torch.allclose(dart_rb[:, 1:], dagger_rb[:, 1:], atol=1e-3)
+
+
+def test_a_continued_grid_trains_the_parents_finished_cells_on_and_leaves_the_parent_alone(tmp_path, capsys):
+    """`continues: PARENT.yaml`: before the parent cell has finished, the continued cell is blocked
+    (exit 1, one line naming the command, no run directory); afterwards it starts as a copy of the
+    parent's run, resumes to the larger budget and exports one curve from 0; the parent's run and
+    committed results are untouched, and its final evaluations are not copied."""
+    parent = write_grid(tmp_path, TOY_GRID.format(budget=1000).replace("seeds: [0, 1]", "seeds: [0]"))
+    child = write_grid(tmp_path, """\
+        name: toy2-more
+        continues: grid.yaml
+        env_steps: 2000
+        """, name="more.yaml")
+    from emts.experiments.grid import load_grid
+
+    g = load_grid(child)
+    assert [c.id for c in g.cells()] == ["toy/emts/seed0"] and g.cells()[0].env_steps == 2000
+    assert g.cells()[0].train_dict()["learner"] == load_grid(parent).cells()[0].train_dict()["learner"]
+    child_run = tmp_path / "runs" / "toy2-more" / "toy" / "emts" / "seed0"
+
+    first = subprocess.run([*EMTS, "experiment", "run", str(child)], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=120)
+    assert first.returncode == 1, first.stderr
+    assert "continues cell toy/emts/seed0 of grid toy2" in first.stderr and "train it there first" in first.stderr
+    assert "Traceback" not in first.stderr and not child_run.exists()
+
+    done = subprocess.run([*EMTS, "experiment", "run", str(parent)], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    parent_run = tmp_path / "runs" / "toy2" / "toy" / "emts" / "seed0"
+    parent_res = tmp_path / "results" / "toy2" / "toy" / "emts" / "seed0"
+    parent_steps = checkpoint_steps(parent_run)
+    assert parent_steps >= 1000
+    (parent_run / "final_heldout").mkdir()  # a parent's final evaluation stays its own
+    parent_curve = (parent_res / "eval.csv").read_bytes()
+
+    second = subprocess.run([*EMTS, "experiment", "run", str(child)], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert f"continues cell toy/emts/seed0 of grid toy2 at {parent_steps} env steps" in second.stderr
+    assert f"resuming at {parent_steps} of 2000" in second.stderr
+    assert checkpoint_steps(child_run) >= 2000 and not (child_run / "final_heldout").exists()
+    assert checkpoint_steps(parent_run) == parent_steps and (parent_res / "eval.csv").read_bytes() == parent_curve
+    res = tmp_path / "results" / "toy2-more" / "toy" / "emts" / "seed0"
+    steps = [int(line.split(",")[0]) for line in (res / "eval.csv").read_text().splitlines()[1:]]
+    parent_rows = [int(line.split(b",")[0]) for line in parent_curve.splitlines()[1:]]
+    assert steps[:len(parent_rows)] == parent_rows and steps == sorted(set(steps)) and steps[-1] >= 2000
+    info = json.loads((res / "run_info.json").read_text())
+    assert info["resumed_from_env_steps"] == parent_steps
+    capsys.readouterr()
+    assert main(["experiment", "status", str(child), "--json", "--results", str(tmp_path / "results" / "toy2-more"),
+                 "--runs", str(tmp_path / "runs" / "toy2-more")]) == 0
+    (cell,) = json.loads(capsys.readouterr().out)["cells"]
+    assert cell["state"] == "done" and not cell["config_changed"]
+
+
+CONTINUATION_BAD = {
+    "budget not above the parent's": ("env_steps: 1000", "key 'env_steps': expected an integer >= 1001"),
+    "a setting of its own": ("env_steps: 2000\nheld_equal: {search: {num_simulations: 10}}", "unknown key 'held_equal'"),
+    "an algorithm the parent lacks": ("env_steps: 2000\nalgorithms: [muzero]", "'muzero' is not one of the algorithms"),
+    "the parent's own name": ("env_steps: 2000\nname: g", "must differ from the grid it continues"),
+    "no such parent": ("env_steps: 2000\ncontinues: nowhere.yaml", "no grid file"),
+}
+
+
+@pytest.mark.parametrize("case", list(CONTINUATION_BAD))
+def test_bad_continued_grid_files_get_a_one_line_error(tmp_path, capsys, case):
+    import yaml
+
+    write_grid(tmp_path, yaml.safe_dump({"name": "g", "env_steps": 1000, "scenarios": ["toy"], "algorithms": {"emts": {}}}))
+    change, expected = CONTINUATION_BAD[case]
+    grid = write_grid(tmp_path, yaml.safe_dump({"continues": "grid.yaml", **yaml.safe_load(change)}), name="more.yaml")
+    assert main(["experiment", "status", str(grid)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert expected in err, err
+
+
+def test_the_paper_300k_grid_continues_the_paper_grids_emts_cells():
+    from emts.experiments.grid import load_grid
+
+    grid, paper = load_grid(PAPER.with_name("paper-300k.yaml")), load_grid(PAPER)
+    cells = grid.cells()
+    assert {c.algo for c in cells} == {"emts"} and len(cells) == 9 and {c.env_steps for c in cells} == {300000}
+    for c in cells:
+        p = grid.parent_cell(c)
+        assert p.grid == "paper" and p.env_steps == 150000
+        assert {**c.train_dict(), "env_steps": 150000} == p.train_dict()  # the same settings, the larger budget
+    assert grid.final_evaluations == paper.final_evaluations

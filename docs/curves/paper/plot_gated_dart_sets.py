@@ -1,7 +1,7 @@
 """The paper grid's EMTS cells guided by the gated-DART encoders (seeds 0-2, as many as have run)
 against the cell the DAgger set guided (docs/journal/2026-12-24-gated-set-joins-the-grid.md,
-docs/journal/2026-12-24-gated-set-on-the-roundabout.md), and a cell continued past the grid's
-150 k where one was (docs/journal/2026-12-24-roundabout-seed2-highway-300k-intersection-time.md).
+docs/journal/2026-12-24-gated-set-on-the-roundabout.md), and the cells continued past the grid's
+150 k where they were (docs/journal/2026-12-24-roundabout-seed2-highway-300k-intersection-time.md).
 
 Run from the repository root:
   python docs/curves/paper/plot_gated_dart_sets.py highway docs/curves/paper/emts_highway_gated_dart_set.png
@@ -22,8 +22,8 @@ SETTINGS = {
         untrained={0: "results/experts/dart/emts_gated_set/untrained/eval.csv",
                    1: "results/experts/dart/emts_gated_set/untrained_seed1/eval.csv",
                    2: "results/experts/dart/emts_gated_set/untrained_seed2/eval.csv"},
-        # the cell continued from 150 k to 300 k on a copy of its run (its rows past 150 k)
-        continued={0: "docs/curves/paper/emts_highway_seed0_300k.csv"},
+        # the cells continued from 150 k to 300 k on copies of their runs (their rows past 150 k)
+        continued={k: f"docs/curves/paper/emts_highway_seed{k}_300k.csv" for k in (0, 1, 2)},
         others=[("DAgger set, grid cell (seed 0)", "results/paper/highway/emts/seed0/superseded/4/eval.csv", "k"),
                 ("DAgger set, a second run (seed 0)", "docs/curves/paper/emts_highway_seed0_reanalyse.csv", "tab:gray")]),
     "roundabout": dict(

@@ -18,6 +18,15 @@ A grid file is YAML::
       emts: {env_steps_per_decision: 10, seeds: [0, 1, 2], hours_per_cell: 2.0, settings: {experts: {...}}}
       muzero: {hours_per_cell: 3.0}
 
+A grid can instead continue another grid's finished cells to a larger budget (the same settings,
+trained on from the parent's last checkpoint; its results and runs live under its own name)::
+
+    name: paper-300k
+    continues: paper.yaml            # the parent grid file, relative to this one
+    env_steps: 300000                # more than the parent's budget
+    algorithms: [emts]               # optional: which of the parent's algorithms (default all) ...
+    scenarios: [highway]             # ... and scenarios (default all)
+
 Learner compute is held equal per env step, not per decision: EMTS decides once per 10-step
 skill and the per-step baselines every step, so the grid derives each algorithm's
 ``learner.replay_ratio`` and ``learner.min_replay_decisions`` from the two env-step rates and
@@ -33,7 +42,7 @@ import fnmatch
 import json
 import math
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType, SimpleNamespace
 from typing import Any, Mapping
@@ -43,8 +52,10 @@ import yaml
 from emts.errors import UserError
 from emts.training.names import ALGOS, TRAIN_SCENARIOS
 
-GRID_KEYS = ("name", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
+GRID_KEYS = ("name", "continues", "env_steps", "scenarios", "seeds", "updates_per_env_step", "learning_starts_env_steps",
              "held_equal", "algorithms", "final_evaluations")
+# a grid that continues another (key continues) takes every training setting from that grid
+CONTINUATION_KEYS = ("name", "continues", "env_steps", "scenarios", "algorithms")
 ALGORITHM_KEYS = ("seeds", "env_steps_per_decision", "hours_per_cell", "demonstrations", "settings", "scenario_settings")
 # TrainConfig keys the grid itself sets for every cell
 GRID_OWNED = {"algo": "the cell", "scenario": "the cell", "seed": "the cell (seeds)", "env_steps": "env_steps",
@@ -115,6 +126,14 @@ class Grid:
     held_equal: Mapping[str, Any]
     algorithms: tuple[AlgorithmEntry, ...]
     final_evaluations: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
+    parent: "Grid | None" = None  # the grid whose finished cells this one trains on further (key continues)
+
+    def parent_cell(self, cell: Cell) -> Cell:
+        """The parent grid's cell that ``cell`` continues (same algorithm, scenario and seed)."""
+        if self.parent is None:
+            raise ValueError(f"grid {self.name} continues no grid")
+        entry = next(e for e in self.parent.algorithms if e.algo == cell.algo)
+        return self.parent._cell(entry, cell.scenario, cell.seed)
 
     def cells(self) -> list[Cell]:
         """All cells, seed-major (every algorithm's seed 0 first, so a first figure exists early)."""
@@ -204,13 +223,13 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
     path = Path(path)
     data = read_yaml(path)
     src = f"grid file {path}"
+    if "continues" in data:
+        return _load_continuation(path, data, src, check_configs)
     _check_keys(src, data, GRID_KEYS)
     for key in ("env_steps", "scenarios", "algorithms"):
         if key not in data:
             raise UserError(f"{src}: missing key {key!r}")
-    name = data.get("name", path.stem)
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
-        raise UserError(f"{src}: key 'name' must be a plain folder name, got {name!r}")
+    name = _grid_name(src, data.get("name", path.stem))
     env_steps = _number(f"{src}: key 'env_steps'", data["env_steps"], integer=True, low=1)
     scenarios = data["scenarios"]
     if not isinstance(scenarios, list) or not scenarios:
@@ -266,10 +285,64 @@ def load_grid(path: str | Path, *, check_configs: bool = True) -> Grid:
                         "{heldout_maps: {maps: heldout}}")
     grid = Grid(name, path, env_steps, tuple(scenarios), upd, starts, _frozen(held), tuple(entries), _frozen(finals))
     if check_configs:
-        for cell in grid.cells():
-            cfg = train_config(cell)
-            for fname in grid.final_evaluations:
-                final_env(grid, cell, fname, cfg)
+        _check_cell_configs(grid)
+    return grid
+
+
+def _grid_name(src: str, name: Any) -> str:
+    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+        raise UserError(f"{src}: key 'name' must be a plain folder name, got {name!r}")
+    return name
+
+
+def _check_cell_configs(grid: Grid) -> None:
+    for cell in grid.cells():
+        cfg = train_config(cell)
+        for fname in grid.final_evaluations:
+            final_env(grid, cell, fname, cfg)
+
+
+def _load_continuation(path: Path, data: Mapping, src: str, check_configs: bool) -> Grid:
+    """A grid with ``continues: PARENT.yaml``: the parent's cells (those of the algorithms and
+    scenarios named) with the same settings at a larger budget. ``hours_per_cell`` scales with the
+    env steps still to train."""
+    _check_keys(f"{src} (it continues a grid, which sets everything else)", data, CONTINUATION_KEYS)
+    ref = data["continues"]
+    if not isinstance(ref, str) or not ref:
+        raise UserError(f"{src}: key 'continues' must name the grid file it continues, e.g. paper.yaml")
+    parent_path = path.parent / ref
+    if not parent_path.is_file():
+        raise UserError(f"{src}: key 'continues': no grid file {parent_path}")
+    if parent_path.resolve() == path.resolve():
+        raise UserError(f"{src}: key 'continues' names the file itself")
+    parent = load_grid(parent_path, check_configs=False)
+    if parent.parent is not None:
+        raise UserError(f"{src}: key 'continues': {parent_path} continues a grid itself; continue that one instead")
+    name = _grid_name(src, data.get("name", path.stem))
+    if name == parent.name:
+        raise UserError(f"{src}: key 'name' must differ from the grid it continues ({parent.name}): "
+                        "its results and runs live under its own name")
+    if "env_steps" not in data:
+        raise UserError(f"{src}: missing key 'env_steps'")
+    env_steps = _number(f"{src}: key 'env_steps'", data["env_steps"], integer=True, low=parent.env_steps + 1)
+    scenarios = data.get("scenarios", list(parent.scenarios))
+    algos = data.get("algorithms", [e.algo for e in parent.algorithms])
+    for key, value, known in (("scenarios", scenarios, parent.scenarios),
+                              ("algorithms", algos, [e.algo for e in parent.algorithms])):
+        if not isinstance(value, list) or not value or len(set(value)) != len(value):
+            raise UserError(f"{src}: key {key!r} must be a list of distinct names")
+        for v in value:
+            if v not in known:
+                raise UserError(f"{src}: key {key!r}: {v!r} is not one of the {key} of grid {parent.name} "
+                                f"({', '.join(known)})")
+    scale = (env_steps - parent.env_steps) / parent.env_steps
+    entries = tuple(replace(e, hours_per_cell=None if e.hours_per_cell is None else e.hours_per_cell * scale)
+                    for e in parent.algorithms if e.algo in algos)
+    grid = Grid(name, path, env_steps, tuple(s for s in parent.scenarios if s in scenarios),
+                parent.updates_per_env_step, parent.learning_starts_env_steps, parent.held_equal, entries,
+                parent.final_evaluations, parent)
+    if check_configs:
+        _check_cell_configs(grid)
     return grid
 
 

@@ -152,6 +152,16 @@ class Runner:
     def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
         from emts.utils.run_info import git_commit
 
+        if self.grid.parent is not None and st.checkpoint_env_steps < 0:
+            if st.committed_env_steps >= 0:
+                kept = supersede_results(cell, self.layout)
+                self.log(f"{tag} {cell.id}: its checkpoints are gone (runs/ was replaced); continuing it again "
+                         f"(the committed curve reached {st.committed_env_steps}; kept in {kept})")
+            why_not = self._copy_parent_run(cell, tag)
+            if why_not:
+                self.log(f"{tag} {cell.id}: not started: {why_not}")
+                return CellOutcome(cell, "blocked", 0, why_not)
+            st = cell_state(cell, self.layout)
         run_dir = self.layout.run_dir(cell)
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "cell.yaml", cell_yaml(cell))
@@ -196,6 +206,33 @@ class Runner:
             return CellOutcome(cell, "stopped", steps, why)
         self.log(f"{tag} {cell.id}: training failed (exit code {rc}); see the error above; its run is in {run_dir}")
         return CellOutcome(cell, "failed", steps, f"exit code {rc}")
+
+    def _copy_parent_run(self, cell: Cell, tag: str) -> str:
+        """A continued grid's cell starts as a copy of its parent cell's finished run (checkpoints,
+        replay, best network, logs; not its final evaluations), which the trainer then resumes.
+        Returns why it cannot ('' once copied); the parent's run is only read."""
+        parent, pcell = self.grid.parent, self.grid.parent_cell(cell)
+        playout = self.layout.sibling(parent.name)
+        pst = cell_state(pcell, playout, config_json(train_config(pcell)))
+        redo = f"`emts experiment run {parent.source} --cells {pcell.id}"
+        if pst.config_changed:
+            return (f"it continues cell {pcell.id} of grid {parent.name}, whose run that grid now configures differently "
+                    f"({', '.join(pst.config_changed[:3])}); train it again there first ({redo} --rerun-changed`)")
+        if pst.checkpoint_env_steps < pcell.env_steps:
+            have = "no checkpoint" if pst.checkpoint_env_steps < 0 else f"a checkpoint at {pst.checkpoint_env_steps}"
+            return (f"it continues cell {pcell.id} of grid {parent.name}, whose run in {playout.run_dir(pcell)} has "
+                    f"{have}, not its finished {pcell.env_steps} env steps; train it there first ({redo}`)")
+        src, dst = playout.run_dir(pcell), self.layout.run_dir(cell)
+        tmp = dst.with_name(dst.name + ".copying")
+        shutil.rmtree(tmp, ignore_errors=True)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("final_*", "cell.yaml"), symlinks=True)
+        if dst.exists():  # no checkpoint in it (else it would resume): an attempt that never trained
+            shutil.rmtree(dst)
+        tmp.rename(dst)  # whole or not at all
+        self.log(f"{tag} {cell.id}: continues cell {pcell.id} of grid {parent.name} at {pst.checkpoint_env_steps} "
+                 f"env steps (its run copied from {src})")
+        return ""
 
     def ensure_demonstrations(self, cell: Cell, tag: str) -> bool:
         """A cell with ``demonstrations: {expert, episodes}`` (EfficientImitate) needs a complete

@@ -38,6 +38,10 @@ class Layout:
     def run_dir(self, cell: Cell) -> Path:
         return self.runs / cell.scenario / cell.algo / f"seed{cell.seed}"
 
+    def sibling(self, grid_name: str) -> "Layout":
+        """The layout of another grid beside this one (results/<name>, runs/<name>): a continued grid's parent."""
+        return Layout(self.results.parent / grid_name, self.runs.parent / grid_name)
+
 
 @dataclass(frozen=True)
 class CellState:
