@@ -22,8 +22,8 @@ SETTINGS = {
         untrained={0: "results/experts/dart/emts_gated_set/untrained/eval.csv",
                    1: "results/experts/dart/emts_gated_set/untrained_seed1/eval.csv",
                    2: "results/experts/dart/emts_gated_set/untrained_seed2/eval.csv"},
-        # the cells continued from 150 k to 300 k on copies of their runs (their rows past 150 k)
-        continued={k: f"docs/curves/paper/emts_highway_seed{k}_300k.csv" for k in (0, 1, 2)},
+        # the cells the paper-300k grid continues from 150 k to 300 k (their rows past 150 k)
+        continued={k: f"results/paper-300k/highway/emts/seed{k}/eval.csv" for k in (0, 1, 2)},
         others=[("DAgger set, grid cell (seed 0)", "results/paper/highway/emts/seed0/superseded/4/eval.csv", "k"),
                 ("DAgger set, a second run (seed 0)", "docs/curves/paper/emts_highway_seed0_reanalyse.csv", "tab:gray")]),
     "roundabout": dict(
