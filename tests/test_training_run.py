@@ -204,6 +204,7 @@ def test_resume_after_sigkill_keeps_counters_replay_and_schedules(tmp_path):
     st2 = _latest_state(run)
     c2 = st2["counters"]
     assert c2["env_steps"] >= target and c2["sessions"] == c["sessions"] + 1
+    assert json.loads((run / "config.json").read_text())["env_steps"] == target  # the budget it trained to
     assert c2["learner_steps"] > c["learner_steps"] and c2["episodes"] > c["episodes"]
     assert st2["replay"]["next_id"] > st["replay"]["next_id"]
     steps = [float(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]

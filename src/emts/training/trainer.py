@@ -50,6 +50,7 @@ from emts.training.replay import ReplayBuffer, ReplayStore
 from emts.training.scenarios import scenario_of
 from emts.training.selfplay import Collector
 from emts.training.targets import make_unroll_batch
+from emts.utils.io import atomic_write_json
 
 
 @dataclass
@@ -136,8 +137,6 @@ class Trainer:
             raise UserError(f"{run_dir} already holds a training run; continue it with `emts train --resume {run_dir}` "
                             "or choose another --out")
         run_dir.mkdir(parents=True, exist_ok=True)
-        from emts.utils.io import atomic_write_json
-
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
         RunLogs.remove(run_dir)
         return cls(cfg, run_dir)
@@ -162,6 +161,7 @@ class Trainer:
         state, _, _ = read_training_checkpoint(ckpt)
         cfg = _with_changes(state["config"], env_steps, log, backend)
         drop_interrupted_checkpoints(run_dir, ckpt)
+        atomic_write_json(run_dir / "config.json", to_dict(cfg))  # what the run trains under now (its budget)
         return cls(cfg, run_dir, state, ckpt)
 
     def _restore(self, state: dict, ckpt: Path) -> None:
@@ -412,7 +412,6 @@ class Trainer:
 
     def write_actor_pids(self, pids: list[int]) -> None:
         """RUN/actors.json: the self-play actors' process ids (for operators; the fault tests kill one)."""
-        from emts.utils.io import atomic_write_json
 
         atomic_write_json(self.run_dir / "actors.json", {"backend": self.cfg.backend, "pids": list(pids),
                                                          "restarts": self.counters.actor_restarts})
