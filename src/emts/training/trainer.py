@@ -412,7 +412,6 @@ class Trainer:
 
     def write_actor_pids(self, pids: list[int]) -> None:
         """RUN/actors.json: the self-play actors' process ids (for operators; the fault tests kill one)."""
-
         atomic_write_json(self.run_dir / "actors.json", {"backend": self.cfg.backend, "pids": list(pids),
                                                          "restarts": self.counters.actor_restarts})
 
