@@ -667,12 +667,19 @@ def test_a_continued_grid_trains_the_parents_finished_cells_on_and_leaves_the_pa
     assert [c.id for c in g.cells()] == ["toy/emts/seed0"] and g.cells()[0].env_steps == 2000
     assert g.cells()[0].train_dict()["learner"] == load_grid(parent).cells()[0].train_dict()["learner"]
     child_run = tmp_path / "runs" / "toy2-more" / "toy" / "emts" / "seed0"
+    res = tmp_path / "results" / "toy2-more" / "toy" / "emts" / "seed0"
+    # a curve committed by an earlier machine whose runs/ (the child's and the parent's) are gone
+    res.mkdir(parents=True)
+    lost_curve = "env_steps,success_rate\n1500,0.5\n"
+    (res / "eval.csv").write_text(lost_curve)
 
     first = subprocess.run([*EMTS, "experiment", "run", str(child)], cwd=tmp_path, capture_output=True, text=True,
                            timeout=120)
     assert first.returncode == 1, first.stderr
     assert "continues cell toy/emts/seed0 of grid toy2" in first.stderr and "train it there first" in first.stderr
     assert "Traceback" not in first.stderr and not child_run.exists()
+    # blocked before anything moved: the committed curve is where it was
+    assert (res / "eval.csv").read_text() == lost_curve and not (res / "superseded").exists()
 
     done = subprocess.run([*EMTS, "experiment", "run", str(parent)], cwd=tmp_path, capture_output=True, text=True,
                           timeout=300)
@@ -688,10 +695,11 @@ def test_a_continued_grid_trains_the_parents_finished_cells_on_and_leaves_the_pa
                             timeout=300)
     assert second.returncode == 0, second.stderr
     assert f"continues cell toy/emts/seed0 of grid toy2 at {parent_steps} env steps" in second.stderr
+    assert "its checkpoints are gone" in second.stderr
+    assert (res / "superseded" / "1" / "eval.csv").read_text() == lost_curve
     assert f"resuming at {parent_steps} of 2000" in second.stderr
     assert checkpoint_steps(child_run) >= 2000 and not (child_run / "final_heldout").exists()
     assert checkpoint_steps(parent_run) == parent_steps and (parent_res / "eval.csv").read_bytes() == parent_curve
-    res = tmp_path / "results" / "toy2-more" / "toy" / "emts" / "seed0"
     steps = [int(line.split(",")[0]) for line in (res / "eval.csv").read_text().splitlines()[1:]]
     parent_rows = [int(line.split(b",")[0]) for line in parent_curve.splitlines()[1:]]
     assert steps[:len(parent_rows)] == parent_rows and steps == sorted(set(steps)) and steps[-1] >= 2000

@@ -153,14 +153,15 @@ class Runner:
         from emts.utils.run_info import git_commit
 
         if self.grid.parent is not None and st.checkpoint_env_steps < 0:
+            # the parent's run first: without it the committed curve stays where it is
+            why_not = self._copy_parent_run(cell, tag)
+            if why_not:
+                self.log(f"{tag} {cell.id}: not started: {why_not}")
+                return CellOutcome(cell, "blocked", max(st.env_steps, 0), why_not)
             if st.committed_env_steps >= 0:
                 kept = supersede_results(cell, self.layout)
                 self.log(f"{tag} {cell.id}: its checkpoints are gone (runs/ was replaced); continuing it again "
                          f"(the committed curve reached {st.committed_env_steps}; kept in {kept})")
-            why_not = self._copy_parent_run(cell, tag)
-            if why_not:
-                self.log(f"{tag} {cell.id}: not started: {why_not}")
-                return CellOutcome(cell, "blocked", 0, why_not)
             st = cell_state(cell, self.layout)
         run_dir = self.layout.run_dir(cell)
         run_dir.mkdir(parents=True, exist_ok=True)
