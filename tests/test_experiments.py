@@ -517,6 +517,35 @@ def test_a_cell_whose_checkpoints_are_gone_restarts_from_0_and_keeps_the_committ
     assert [r["runs"] for r in json.loads((fig / "comparison.json").read_text())] == [1]
 
 
+def test_retrain_lost_trains_a_done_cell_whose_run_is_gone_again_and_a_continuing_grid_names_it(tmp_path, capsys):
+    """A done cell whose checkpoints the machine lacks stays done for a plain run; a grid that
+    continues it is blocked with the command to run (`--retrain-lost`); that flag keeps the committed
+    files in superseded/1/ and trains the cell again from 0 to a checkpoint the child can copy."""
+    parent = write_grid(tmp_path, TOY_GRID.format(budget=500))
+    child = write_grid(tmp_path, "name: toy2-more\ncontinues: grid.yaml\nenv_steps: 1000\n", name="more.yaml")
+    folders = ["--cells", "toy/emts/seed0", "--results", str(tmp_path / "results" / "toy2"),
+               "--runs", str(tmp_path / "runs" / "toy2")]
+    assert main(["experiment", "run", str(parent), *folders]) == 0
+    res = tmp_path / "results" / "toy2" / "toy" / "emts" / "seed0"
+    first = (res / "eval.csv").read_text()
+    shutil.rmtree(tmp_path / "runs")
+    capsys.readouterr()
+    assert main(["experiment", "run", str(parent), *folders]) == 0
+    assert "1 done, 0 to train" in capsys.readouterr().err
+    child_folders = ["--results", str(tmp_path / "results" / "toy2-more"), "--runs", str(tmp_path / "runs" / "toy2-more")]
+    assert main(["experiment", "run", str(child), *child_folders]) == 1
+    err = capsys.readouterr().err
+    assert "--cells toy/emts/seed0 --retrain-lost" in err and "no checkpoint" in err, err
+    assert main(["experiment", "run", str(parent), "--retrain-lost", *folders]) == 0
+    err = capsys.readouterr().err
+    assert "no checkpoint, not its 500 env steps; training it again from 0" in err and "training 0 -> 500" in err, err
+    assert (res / "superseded" / "1" / "eval.csv").read_text() == first
+    assert json.loads((res / "cell.json").read_text())["done"]
+    assert checkpoint_steps(tmp_path / "runs" / "toy2" / "toy" / "emts" / "seed0") >= 500
+    assert main(["experiment", "run", str(parent), "--retrain-lost", *folders]) == 0  # now present: nothing to do
+    assert "1 done, 0 to train" in capsys.readouterr().err and not (res / "superseded" / "2").exists()
+
+
 def test_a_changed_grid_blocks_resuming_and_rerun_changed_trains_the_cell_again(tmp_path, capsys):
     """A cell whose committed run the grid now configures differently: status names the keys; a done
     one stays done and a checkpointed partial one is blocked (exit 1) instead of being continued

@@ -28,7 +28,8 @@ def cmd_run(args) -> int:
     cells = grid.select(args.cells)
     deadline = time.time() + 3600.0 * args.max_hours if args.max_hours is not None else None
     outcomes = Runner(grid, _layout(args, grid), deadline, grace_s=args.grace_s,
-                      start_partial=args.start_partial, rerun_changed=args.rerun_changed).run(cells)
+                      start_partial=args.start_partial, rerun_changed=args.rerun_changed,
+                      retrain_lost=args.retrain_lost).run(cells)
     counts: dict[str, int] = {}
     for o in outcomes:
         counts[o.outcome] = counts.get(o.outcome, 0) + 1
@@ -121,6 +122,10 @@ def register(sub) -> None:
                    help="train again from 0 the cells (done ones included) whose committed run the grid now "
                         "configures differently (status: config_changed); their committed files move to "
                         "superseded/<k>/ and their run directory to SEED.superseded<k>")
+    r.add_argument("--retrain-lost", dest="retrain_lost", action="store_true",
+                   help="train again from 0 the selected done cells whose checkpoints are not on this machine "
+                        "(runs/ was replaced), so that a grid which continues them can; their committed files "
+                        "move to superseded/<k>/")
     r.add_argument("--grace-s", dest="grace_s", type=float, default=600.0, help=argparse.SUPPRESS)  # tests: seconds between SIGTERM and SIGKILL
     r.set_defaults(func=cmd_run)
     s = esub.add_parser("status", help="every cell: done / partial / missing, env steps, last evaluation")

@@ -70,10 +70,11 @@ def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
 
 class Runner:
     def __init__(self, grid: Grid, layout: Layout, deadline: float | None, grace_s: float = 600.0, log=None,
-                 start_partial: bool = False, rerun_changed: bool = False):
+                 start_partial: bool = False, rerun_changed: bool = False, retrain_lost: bool = False):
         self.grid = grid
         self.start_partial = start_partial  # start cells that cannot finish by the deadline
         self.rerun_changed = rerun_changed  # retrain cells whose committed run the grid now configures differently
+        self.retrain_lost = retrain_lost  # retrain done cells whose checkpoints this machine lacks (to continue them)
         self.layout = layout
         self.deadline = deadline
         self.grace_s = grace_s
@@ -101,7 +102,16 @@ class Runner:
         if self.rerun_changed:
             for c in cells:
                 if states[c.id].config_changed:
-                    self._set_aside(c, states[c.id])
+                    changed = states[c.id].config_changed
+                    self._set_aside(c, f"the grid now sets {', '.join(changed[:3])}{' ...' if len(changed) > 3 else ''} "
+                                       "differently")
+                    states[c.id] = cell_state(c, self.layout, config_json(train_config(c)))
+        if self.retrain_lost:
+            for c in cells:
+                st = states[c.id]
+                if st.state == "done" and st.checkpoint_env_steps < c.env_steps:
+                    have = "no checkpoint" if st.checkpoint_env_steps < 0 else f"a checkpoint at {st.checkpoint_env_steps}"
+                    self._set_aside(c, f"its run on this machine has {have}, not its {c.env_steps} env steps")
                     states[c.id] = cell_state(c, self.layout, config_json(train_config(c)))
         # finish what was started first, then the missing cells in grid order (seed-major)
         todo = [c for c in cells if states[c.id].state == "partial"] + [c for c in cells if states[c.id].state == "missing"]
@@ -135,9 +145,10 @@ class Runner:
             outcomes.append(self._train_cell(cell, st, f"[{i + 1}/{len(todo)}]"))
         return outcomes
 
-    def _set_aside(self, cell: Cell, st) -> None:
-        """``--rerun-changed``: the cell's committed files to superseded/<k>/, its run directory to
-        SEED.superseded<k>, so it trains again from 0 under the grid's present settings."""
+    def _set_aside(self, cell: Cell, why: str) -> None:
+        """``--rerun-changed`` / ``--retrain-lost``: the cell's committed files to superseded/<k>/,
+        its run directory (if any) to SEED.superseded<k>, so it trains again from 0 under the grid's
+        present settings."""
         kept = supersede_results(cell, self.layout)
         run_dir = self.layout.run_dir(cell)
         run_note = "no run directory to move"
@@ -145,9 +156,7 @@ class Runner:
             moved = first_free(lambda k: run_dir.with_name(f"{run_dir.name}.superseded{k}"))
             run_dir.rename(moved)
             run_note = f"run moved to {moved}"
-        self.log(f"{cell.id}: the grid now sets {', '.join(st.config_changed[:3])}"
-                 f"{' ...' if len(st.config_changed) > 3 else ''} differently; training it again from 0 "
-                 f"(results kept in {kept}, {run_note})")
+        self.log(f"{cell.id}: {why}; training it again from 0 (results kept in {kept}, {run_note})")
 
     def _train_cell(self, cell: Cell, st, tag: str) -> CellOutcome:
         from emts.utils.run_info import git_commit
@@ -221,8 +230,9 @@ class Runner:
                     f"({', '.join(pst.config_changed[:3])}); train it again there first ({redo} --rerun-changed`)")
         if pst.checkpoint_env_steps < pcell.env_steps:
             have = "no checkpoint" if pst.checkpoint_env_steps < 0 else f"a checkpoint at {pst.checkpoint_env_steps}"
+            again = " --retrain-lost" if pst.state == "done" else ""
             return (f"it continues cell {pcell.id} of grid {parent.name}, whose run in {playout.run_dir(pcell)} has "
-                    f"{have}, not its finished {pcell.env_steps} env steps; train it there first ({redo}`)")
+                    f"{have}, not its finished {pcell.env_steps} env steps; train it there first ({redo}{again}`)")
         src, dst = playout.run_dir(pcell), self.layout.run_dir(cell)
         tmp = dst.with_name(dst.name + ".copying")
         shutil.rmtree(tmp, ignore_errors=True)
