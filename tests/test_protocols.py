@@ -265,3 +265,89 @@ def test_paper_intersection_tasks_turn_at_the_last_junction():
         assert seen == {"uturn", "straight", "left"}
     finally:
         env.close()
+
+
+class _StubCar:
+    def __init__(self, name: str):
+        self.id = name
+        self.crash_vehicle = False
+        self.speed_km_h = 20.0
+
+
+def test_stuck_traffic_clearing_counts_consecutive_standing_steps_of_collided_cars_only():
+    """A car goes once it has collided (at any earlier step) and then stood below 2 km/h for
+    the set number of consecutive steps; moving again resets its count; a car that stands but
+    never collided (a queue) stays."""
+    from emts.envs.offline import prepare_metadrive
+    from emts.envs.traffic import STUCK_KMH, manager_classes
+
+    prepare_metadrive(render_3d=False)
+    _, _, manager_cls = manager_classes()
+    m = object.__new__(manager_cls)  # the bookkeeping only: no engine
+    crashed, queued = _StubCar("crashed"), _StubCar("queued")
+    m._traffic_vehicles, m._collided, m._standing_steps, m.cleared = [crashed, queued], set(), {}, 0
+    m.clear_stuck_after_steps = 3
+    removed = []
+    m.clear_objects = lambda ids: removed.extend(ids)
+
+    crashed.crash_vehicle = True  # touches another car while moving
+    m._clear_stuck()
+    crashed.crash_vehicle = False
+    crashed.speed_km_h = queued.speed_km_h = STUCK_KMH / 2
+    m._clear_stuck()
+    m._clear_stuck()  # 2 standing steps
+    crashed.speed_km_h = 5.0  # it moves: the count starts again
+    m._clear_stuck()
+    crashed.speed_km_h = 0.0
+    m._clear_stuck()
+    m._clear_stuck()
+    assert removed == [] and m.cleared == 0
+    m._clear_stuck()  # 3 consecutive standing steps after its collision
+    assert removed == ["crashed"] and m.cleared == 1
+    assert m._traffic_vehicles == [queued]  # standing 6 steps, never collided
+    m._clear_stuck()
+    assert removed == ["crashed"]
+
+
+def test_stuck_traffic_clearing_needs_emts_traffic_manager():
+    with pytest.raises(UserError, match="clear_stuck_traffic_s") as exc:
+        load_config(EnvConfig, None, ["scenario=intersection", "clear_stuck_traffic_s=3"])
+    assert "\n" not in str(exc.value)
+    cfg = load_config(EnvConfig, None, ["scenario=intersection", "protocol=paper", "clear_stuck_traffic_s=3"])
+    assert cfg.clear_stuck_traffic_s == 3.0
+
+
+@pytest.mark.slow
+def test_paper_intersection_jam_is_cleared_only_when_asked():
+    """Real MetaDrive, seed 100000 with expert-normal: its traffic collides in the junction and
+    stands; with clear_stuck_traffic_s the cars go (the first after 3 s of standing), without it none."""
+    from emts.envs.scenarios import make_env
+    from emts.envs.traffic import STUCK_KMH
+    from emts.experts.drivers import make_driver
+
+    stood_after_collision = {}
+    for clear in (None, 3.0):
+        env = make_env("intersection", config=EnvConfig(scenario="intersection", protocol="paper",
+                                                        clear_stuck_traffic_s=clear))
+        driver = make_driver("expert-normal")
+        try:
+            obs, _ = env.reset(seed=100000)
+            driver.reset(env, 100000)
+            collided, standing = set(), {}
+            for _ in range(300):
+                obs, _, terminated, truncated, _ = env.step(driver.act(obs, env))
+                assert not (terminated or truncated)
+                for v in env.metadrive.engine.traffic_manager._traffic_vehicles:
+                    if v.crash_vehicle:
+                        collided.add(v.id)
+                    standing[v.id] = standing.get(v.id, 0) + 1 if (v.id in collided and v.speed_km_h < STUCK_KMH) else 0
+            stood_after_collision[clear] = max(standing.values())
+            cleared = env.traffic_cleared
+        finally:
+            env.close()
+        if clear is None:
+            assert cleared == 0
+        else:
+            assert cleared >= 1
+    assert stood_after_collision[None] > 30  # without clearing a collided car stands longer than 3 s
+    assert stood_after_collision[3.0] <= 30  # with it, none of those left stands longer

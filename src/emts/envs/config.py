@@ -41,6 +41,9 @@ class EnvConfig:
     time_limit: Optional[int] = param(None, "fixed steps of 0.1 s before a timeout (default: set by min_mean_speed_kmh)", low=10, high=100000)
     min_mean_speed_kmh: Optional[float] = param(None, "time limit = route length / this speed (default per scenario, see README)", low=1.0, high=200.0)
     lanes: Optional[int] = param(None, "lanes per direction on every map (default: the protocol's: 3 strict, 4-6 drawn per map paper)", low=1, high=6)
+    clear_stuck_traffic_s: Optional[float] = param(None, "take a traffic car off the road once it has collided and then "
+                                                   "stood below 2 km/h for this many seconds (default: never, as in MetaDrive; "
+                                                   "protocols with emts's traffic manager only; docs/scenarios.md)", low=0.1, high=3600.0)
     train_seeds: int = param(10000, "training scenarios are seeds [0, train_seeds)", low=1)
     eval_seed_start: int = param(100000, "first held-out evaluation seed (never used in training)", low=0)
     eval_seeds: int = param(1000, "number of held-out evaluation seeds", low=1)
@@ -57,6 +60,9 @@ class EnvConfig:
         if self.eval_seed_start < self.train_seeds:
             raise UserError("config key 'env.eval_seed_start' must be >= env.train_seeds so evaluation seeds stay held out")
         spec = self.spec  # an unregistered (scenario, protocol) is a one-line error
+        if self.clear_stuck_traffic_s is not None and not spec.traffic.emts_manager:
+            raise UserError(f"config key 'env.clear_stuck_traffic_s': the {self.protocol} {self.scenario} runs MetaDrive's "
+                            "stock traffic manager, which cannot clear cars; use the paper protocol or leave it unset")
         if self.maps is not None and spec.train_maps is None and self.maps != "heldout":
             raise UserError(f"config key 'env.maps': the {self.protocol} protocol has no fixed map set; every "
                             "evaluation seed is a held-out map (use env.maps=heldout or leave it unset)")

@@ -103,6 +103,8 @@ def metadrive_env_class(cfg: EnvConfig):
             maps.lanes, maps.lane_width_m = lanes, widths
             traffic = traffic_manager_cls()
             traffic.spec = spec.traffic
+            if cfg.clear_stuck_traffic_s is not None:  # steps of 0.1 s
+                traffic.clear_stuck_after_steps = max(1, round(cfg.clear_stuck_traffic_s / 0.1))
             self.engine.update_manager("map_manager", maps)
             self.engine.update_manager("traffic_manager", traffic)
 
@@ -163,6 +165,11 @@ class DrivingEnv(gym.Env):
     @property
     def vehicle(self):
         return self._md.agent
+
+    @property
+    def traffic_cleared(self) -> int:
+        """Traffic cars taken off this episode (``EnvConfig.clear_stuck_traffic_s``; 0 without it)."""
+        return int(getattr(self._md.engine.traffic_manager, "cleared", 0)) if self._md is not None else 0
 
     def _make_metadrive(self):
         prepare_metadrive(render_3d=False)

@@ -5,7 +5,8 @@
 * :class:`ProtocolTrafficManager`: traffic drawn from the *episode* seed (the map comes from the
   map seed, so ten maps still give varied traffic), with a per-block density offset, and either
   MetaDrive's trigger mode or the authors' placement: cars only on the blocks near the start,
-  all moving from the first step, each with a slow IDM (:class:`SlowIDMPolicy`).
+  all moving from the first step, each with a slow IDM (:class:`SlowIDMPolicy`); optionally it
+  takes off cars that collided and then stood (``EnvConfig.clear_stuck_traffic_s``; never by default).
 
 Built lazily (importing MetaDrive needs :func:`emts.envs.offline.prepare_metadrive` first).
 """
@@ -15,6 +16,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+
+#: Below this speed a collided car counts as standing (``EnvConfig.clear_stuck_traffic_s``).
+STUCK_KMH = 2.0
 
 
 def lane_target_speed_kmh(lane_index: int, lanes: int, speed_kmh: float, spread_kmh: float) -> float:
@@ -57,9 +62,41 @@ def _classes():
         spec = None  # TrafficSpec, set by the env before the engine starts
         episode_seed = 0  # set by the env before every reset
 
+        clear_stuck_after_steps = None  # int: take off a car that collided and then stood this many steps
+
         def reset(self):
             BaseManager.seed(self, int(self.episode_seed))  # the episode's traffic, not the map's
             super().reset()
+            self._collided: set = set()  # cars that touched another car (or the ego) this episode
+            self._standing_steps: dict = {}  # collided car -> consecutive steps below STUCK_KMH
+            self.cleared = 0  # cars taken off this episode
+
+        def after_step(self, *args, **kwargs):
+            out = super().after_step(*args, **kwargs)
+            if self.clear_stuck_after_steps is not None:
+                self._clear_stuck()
+            return out
+
+        def _clear_stuck(self) -> None:
+            """MetaDrive never removes a car that crashed: in trigger mode two cars that collide in
+            a junction stand there for the rest of the episode and the lanes behind them jam
+            (docs/scenarios.md). A car that collided and then stood for the set time goes."""
+            gone = []
+            for v in self._traffic_vehicles:
+                if getattr(v, "crash_vehicle", False):
+                    self._collided.add(v.id)
+                if v.id in self._collided and v.speed_km_h < STUCK_KMH:
+                    n = self._standing_steps.get(v.id, 0) + 1
+                    self._standing_steps[v.id] = n
+                    if n >= self.clear_stuck_after_steps:
+                        gone.append(v)
+                else:
+                    self._standing_steps.pop(v.id, None)
+            for v in gone:
+                self.clear_objects([v.id])
+                self._traffic_vehicles.remove(v)
+                self._standing_steps.pop(v.id, None)
+                self.cleared += 1
 
         def seed(self, random_seed):
             pass  # the engine seeds managers with the map seed; traffic follows the episode seed
