@@ -61,6 +61,11 @@ def _latest_checkpoint_name(run_dir: Path) -> str | None:
     return None if ckpt is None else ckpt.name
 
 
+def _checkpoint_words(st) -> str:
+    """What a cell's run directory holds, for messages: "no checkpoint" or "a checkpoint at N"."""
+    return "no checkpoint" if st.checkpoint_env_steps < 0 else f"a checkpoint at {st.checkpoint_env_steps}"
+
+
 def train_command(cell: Cell, run_dir: Path, resume: bool) -> list[str]:
     base = [sys.executable, "-m", "emts.cli", "train"]
     if resume:
@@ -110,8 +115,7 @@ class Runner:
             for c in cells:
                 st = states[c.id]
                 if st.state == "done" and st.checkpoint_env_steps < c.env_steps:
-                    have = "no checkpoint" if st.checkpoint_env_steps < 0 else f"a checkpoint at {st.checkpoint_env_steps}"
-                    self._set_aside(c, f"its run on this machine has {have}, not its {c.env_steps} env steps")
+                    self._set_aside(c, f"its run on this machine has {_checkpoint_words(st)}, not its {c.env_steps} env steps")
                     states[c.id] = cell_state(c, self.layout, config_json(train_config(c)))
         # finish what was started first, then the missing cells in grid order (seed-major)
         todo = [c for c in cells if states[c.id].state == "partial"] + [c for c in cells if states[c.id].state == "missing"]
@@ -229,7 +233,7 @@ class Runner:
             return (f"it continues cell {pcell.id} of grid {parent.name}, whose run that grid now configures differently "
                     f"({', '.join(pst.config_changed[:3])}); train it again there first ({redo} --rerun-changed`)")
         if pst.checkpoint_env_steps < pcell.env_steps:
-            have = "no checkpoint" if pst.checkpoint_env_steps < 0 else f"a checkpoint at {pst.checkpoint_env_steps}"
+            have = _checkpoint_words(pst)
             again = " --retrain-lost" if pst.state == "done" else ""
             return (f"it continues cell {pcell.id} of grid {parent.name}, whose run in {playout.run_dir(pcell)} has "
                     f"{have}, not its finished {pcell.env_steps} env steps; train it there first ({redo}{again}`)")
