@@ -94,8 +94,8 @@ algorithms:
       # the roundabout's aggressive and cruise encoders from the same recipe, beside the DAgger normal one
       # (docs/journal/2026-12-24-gated-set-on-the-roundabout.md)
       # the authors' roundabout discount of 0.9 per decision (ten 1 s skills of horizon): success
-      # 0.10 / 0.05 / 0.07 over 60-150 k against 0.05 / 0.00 / 0.02 at 0.97, seeds 0-2
-      # (docs/journal/2026-12-25-roundabout-discount-09-seeds-1-2.md)
+      # 0.10 / 0.05 / 0.10 over 60-150 k against 0.05 / 0.00 / 0.03 at 0.97, seeds 0-2
+      # (docs/journal/2026-12-25-roundabout-discount-joins-the-grid.md)
       roundabout:
         targets: {discount: 0.9}
         experts:
